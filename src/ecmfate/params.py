@@ -1,0 +1,340 @@
+"""Model parameters: one frozen dataclass whose defaults are the paper's Table 1.
+
+Every field carries metadata ``source``:
+
+* ``"paper"``   -- stated in Peurichard et al. (2019), Table 1 or the text;
+* ``"derived"`` -- follows from the paper's numbers or equations;
+* ``"default"`` -- **not given by the paper**; our documented choice (see
+  ``docs/model.md``, section "Values the paper does not give"), with the reason in
+  ``reason``.
+
+Field names follow the paper's vocabulary (``nu_f``, ``P_f``, ``chi_l`` ...). Rates are
+per t_ref, lengths in the paper's unit (about 45 um), areas in squared units.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass, field, fields
+from typing import Any, Mapping
+
+__all__ = ["Params", "ParameterError", "parameter_table"]
+
+
+class ParameterError(ValueError):
+    """Raised for an unknown parameter name or an invalid value (message names the key)."""
+
+
+def _p(default, desc, source="paper", reason="", symbol=""):
+    return field(
+        default=default,
+        metadata={"desc": desc, "source": source, "reason": reason, "symbol": symbol},
+    )
+
+
+def _d(default, desc, reason, symbol=""):
+    """A value the paper does not give (UNKNOWN -> DEFAULT)."""
+    return _p(default, desc, "default", reason, symbol)
+
+
+@dataclass(frozen=True)
+class Params:
+    # ------------------------------------------------------------------ agents
+    n_cells_target: int = _p(190, "number of cells before injury (an outcome of homeostasis)", symbol="N_a")
+    R_max: float = _p(0.66, "maximal cell radius (30 um)", symbol="R_max")
+    R_new: float = _p(0.1, "radius of a newly inseminated cell (~4 um)", symbol="R_new")
+    n_fibers: int = _p(1600, "number of fibre elements before injury", symbol="N_f")
+    L_f: float = _p(1.2, "fibre element length (60 um)", symbol="L_f")
+    # ------------------------------------------------------ mechanical interactions
+    d0: float = _p(0.4, "fibre width: orthogonal repulsion reach (20 um)", symbol="d_0")
+    W0: float = _p(10.0, "minimal cell-fibre repulsion strength", symbol="W_0")
+    W1: float = _p(15.0, "maximal cell-fibre repulsion strength", symbol="W_1")
+    W_ff: float = _p(5.0, "fibre-fibre repulsion strength", symbol="W~")
+    c1: float = _d(5.0, "alignment (bending) stiffness of linked fibres",
+                   "paper says only c1 > 0; equal to W~ so that fibres bend around cells "
+                   "without being floppy (model-notes sec. 11); main calibration knob", symbol="c_1")
+    W_cell_law: str = _d("local_nematic", "law for the cell-fibre strength W~_k in [W0, W1]",
+                         "paper defers to Peurichard2016; W~_k = W0 + (W1-W0) S_k with S_k = 2 lambda+ - 1 "
+                         "the nematic order of fibres within r_al (model-notes sec. 3.3); "
+                         "'constant' gives W~_k = W0", symbol="W~_k")
+    r_al: float = _d(1.2, "radius of the neighbourhood used for the local alignment S_k",
+                     "not in the paper; one fibre length (model-notes sec. 3.3)", symbol="r_al")
+    al_min_neighbours: int = _d(3, "below this many fibres in the neighbourhood, W~_k = W0",
+                                "isolated fibres must not count as aligned", symbol="")
+    repel_linked: bool = _d(True, "linked fibre pairs also repel each other",
+                            "the paper's sum has no exclusion; switch kept (model-notes sec. 3.1)")
+    pair_count: str = _d("unordered", "'unordered': each fibre pair and each link counted once; "
+                         "'ordered': the paper's literal double sums (pairs and links twice)",
+                         "the literal sums double count (model-notes sec. 3.1)")
+    # ---------------------------------------------------------------- solver
+    solver_step: float = _d(1e-3, "gradient step tau for positions (length^2 per energy unit)",
+                            "paper says only 'constrained minimisation' (model-notes sec. 4)", symbol="tau")
+    solver_theta_factor: float = _d(12.0 / 1.2**2, "tau_theta = factor * tau (rod mobility 12/L_f^2)",
+                                    "tip displacements comparable to centre displacements (model-notes sec. 4)")
+    solver_max_step: float = _d(0.05, "cap on any single displacement per iteration (length)",
+                                "safety against the 1/r curvature at fibre tips")
+    solver_max_iter: int = _d(400, "maximal number of minimiser iterations per relaxation",
+                              "model-notes sec. 4 suggests 200-500")
+    solver_energy_rtol: float = _d(1e-6, "stop when the energy decrease per iteration is below rtol*|W| + atol",
+                                   "stationarity test of the projected-gradient iteration")
+    solver_energy_atol: float = _d(1e-6, "absolute part of the stationarity test", "see solver_energy_rtol")
+    solver_projection_iter: int = _d(200, "maximal Gauss-Seidel sweeps of one constraint projection",
+                                     "projection converges in a few sweeps; cap as a safety")
+    overlap_tol: float = _d(1e-3, "allowed relative cell overlap (R_i+R_j-|X_i-X_j|)/(R_i+R_j)",
+                            "issue 2 default tolerance")
+    link_tol: float = _d(1e-3, "allowed link error |Psi_km| / L_f", "issue 2 default tolerance")
+    neighbour_skin: float = _d(0.3, "Verlet skin added to every cut-off of the neighbour lists",
+                               "pure numerics: lists are rebuilt when an agent moved more than skin/2")
+    # -------------------------------------------------------- tissue / links
+    chi_l: float = _p(0.1, "link fraction chi_l = nu_l/(nu_l+nu_d)", symbol="chi_l")
+    nu_d: float = _p(1e-3, "unlinking frequency per linked pair", symbol="nu_d")
+    initial_link_fraction: float = _p(0.4, "probability that a crossing pair of the initial network is linked",
+                                      symbol="")
+    # ------------------------------------------------------ biological phenomena
+    nu_f: float = _p(1.0, "fibre (diamond) insemination frequency nu_f* (grid value; Table 1 says 'adapted')",
+                     symbol="nu_f*")
+    P_f: float = _p(0.2, "linking probability of new fibre crossings at creation (grid value)", symbol="P_f")
+    nu_R: float = _p(20.0, "injury-signal insemination frequency (4 /day)", symbol="nu_R*")
+    nu_D: float = _p(0.5, "injury-signal suppression frequency (0.1 /day)", symbol="nu_D*")
+    nu_a: float = _p(0.2, "cell insemination frequency (0.04 /day)", symbol="nu_a*")
+    t_g: float = _p(20.0, "mean time for a cell to grow to R_max (100 days)", symbol="t_g")
+    rho_g: float = _d(0.5, "growth noise amplitude in R^3 += K_g (1 + eta rho_g)",
+                      "not in the paper (model-notes sec. 8.3)", symbol="rho_g")
+    growth_noise: str = _d("per_cell", "'per_cell': eta drawn once at birth; 'per_step': redrawn every step",
+                           "the paper does not say; per-cell gives heterogeneous growth speeds")
+    L_c0: float = _p(0.6, "critical gradient length", symbol="L_c^0")
+    rho_s: float = _p(0.5, "critical agent density", symbol="rho_s")
+    h_s: float = _p(0.1, "width of the smoothing function psi", symbol="h_s")
+    rho0: float = _d(0.01, "regulariser of the inverse gradient length g = |grad rho|/(rho + rho0)",
+                     "not in the paper; must be << 0.05, the density at the wound edge (model-notes sec. 7)",
+                     symbol="rho_0")
+    # diamonds of new fibres
+    diamond_side: float = _d(1.0, "side of the rhombus of a new fibre diamond",
+                             "geometry not in the paper: L_f - 2 * overhang (model-notes sec. 8.4)", symbol="s_r")
+    diamond_half_angle: float = _d(math.pi / 6, "half-angle between each side and the major axis",
+                                   "not in the paper (model-notes sec. 8.4)", symbol="alpha")
+    # -------------------------------------------------------------- signals (SPH)
+    h_sph: float = _p(0.4, "SPH kernel radius h = L_f/3", symbol="h")
+    rho_R_star: float = _d(1.0, "SPH regulariser rho_R*", "not in the paper (model-notes sec. 8.5)",
+                           symbol="rho_R*")
+    d0_sph: float = _d(1.0, "SPH diffusion strength (the paper reuses the symbol d0)",
+                       "not in the paper (model-notes sec. 8.5)", symbol="d_0 (SPH)")
+    m_sph: float = _d(1.0, "SPH particle mass m_j", "not in the paper (model-notes sec. 8.5)", symbol="m_j")
+    D_radius: float = _p(0.3, "radius L_f/4 of the ball of fibres entering D(X)", symbol="L_f/4")
+    cfl: float = _p(0.5, "CFL constant C <= 1/2 of the SPH sub-steps", symbol="C")
+    # ------------------------------------------------------------------ numerics
+    domain_area: float = _p(1300.0, "area of the periodic square domain (2.6 mm^2)", symbol="|Omega|")
+    N_omega: int = _p(1444, "number of PIC boxes (and sample points per step)", symbol="N_Omega")
+    dt: float = _d(0.05, "time step (t_ref)",
+                   "not in the paper; chosen by the dt vs dt/2 sensitivity check in docs/model.md",
+                   symbol="Delta t")
+    t_homeostasis: float = _d(40.0, "duration of the homeostasis phase (t_ref)",
+                              "not in the paper: cells are born within ~3 t_ref and reach R_max ~20 t_ref "
+                              "later (model-notes sec. 9.1)", symbol="t_hom")
+    t_reconstruction: float = _p(80.0, "duration of the reconstruction phase after the injury (t_ref)")
+    record_every: int = _d(1, "write one time-series row every this many steps", "output size only")
+    snapshot_every: float = _d(10.0, "regular snapshot interval (t_ref)", "output size only")
+    snapshot_times: tuple = _d((0.2, 10.0, 20.0, 80.0), "extra snapshot times after the start of a phase",
+                               "the figure columns (model-notes sec. 12)")
+    # -------------------------------------------------------------- quantifiers
+    eps_a_factor: float = _p(0.5, "cell-neighbour tolerance eps_a = factor * max(R_i, R_j)", symbol="eps_a")
+    tau_f: float = _p(1.0 / 3.0, "fibre-neighbour ellipse parameter", symbol="tau_f")
+    E0: float = _p(0.6, "normalisation of E in Upsilon")
+    A0: float = _p(0.2, "normalisation of A in Upsilon")
+    N_C0: float = _p(10.0, "normalisation of N_C in Upsilon")
+    N_E0: float = _p(0.2, "normalisation of N_E in Upsilon")
+
+    # ------------------------------------------------------------ validation
+    def __post_init__(self):
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.type in ("float", float) and isinstance(v, bool):
+                raise ParameterError(f"parameter {f.name!r}: expected a number, got {v!r}")
+        positive = ["R_max", "R_new", "L_f", "d0", "domain_area", "dt", "h_sph", "t_g", "solver_step",
+                    "h_s", "rho_s", "N_omega", "r_al", "diamond_side", "D_radius", "cfl"]
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ParameterError(f"parameter {name!r} must be > 0, got {getattr(self, name)!r}")
+        nonneg = ["W0", "W1", "W_ff", "c1", "nu_d", "nu_f", "nu_R", "nu_D", "nu_a", "rho_g", "rho0",
+                  "rho_R_star", "d0_sph", "m_sph", "t_homeostasis", "t_reconstruction", "n_fibers",
+                  "overlap_tol", "link_tol", "neighbour_skin", "snapshot_every"]
+        for name in nonneg:
+            if not getattr(self, name) >= 0:
+                raise ParameterError(f"parameter {name!r} must be >= 0, got {getattr(self, name)!r}")
+        for name in ("chi_l", "P_f", "initial_link_fraction"):
+            v = getattr(self, name)
+            if not 0.0 <= v <= 1.0:
+                raise ParameterError(f"parameter {name!r} must lie in [0, 1], got {v!r}")
+        if self.chi_l >= 1.0:
+            raise ParameterError("parameter 'chi_l' must be < 1 (nu_l = chi_l/(1-chi_l) nu_d)")
+        if self.W1 < self.W0:
+            raise ParameterError(f"parameter 'W1' ({self.W1}) must be >= 'W0' ({self.W0})")
+        if self.R_new > self.R_max:
+            raise ParameterError(f"parameter 'R_new' ({self.R_new}) must be <= 'R_max' ({self.R_max})")
+        if self.W_cell_law not in ("local_nematic", "constant"):
+            raise ParameterError(f"parameter 'W_cell_law' must be 'local_nematic' or 'constant', got {self.W_cell_law!r}")
+        if self.pair_count not in ("unordered", "ordered"):
+            raise ParameterError(f"parameter 'pair_count' must be 'unordered' or 'ordered', got {self.pair_count!r}")
+        if self.growth_noise not in ("per_cell", "per_step"):
+            raise ParameterError(f"parameter 'growth_noise' must be 'per_cell' or 'per_step', got {self.growth_noise!r}")
+        if self.record_every < 1:
+            raise ParameterError("parameter 'record_every' must be >= 1")
+        if self.box_length < 4 * max(self.L_f, self.R_max * 2 + 2 * self.d0):
+            raise ParameterError(f"parameter 'domain_area' ({self.domain_area}) is too small: the box side "
+                                 f"{self.box_length:.3g} must exceed 4 interaction ranges")
+
+    # -------------------------------------------------------------- derived
+    @property
+    def box_length(self) -> float:
+        """Side 2 x_max of the periodic square Omega = [-x_max, x_max)^2."""
+        return math.sqrt(self.domain_area)
+
+    @property
+    def x_max(self) -> float:
+        return 0.5 * self.box_length
+
+    @property
+    def nu_l(self) -> float:
+        """Linking frequency per crossing unlinked pair: nu_l = chi_l/(1 - chi_l) nu_d.
+
+        (The paper's t_l = chi/(1-chi) t_d is inverted; model-notes sec. 6.)"""
+        return self.chi_l / (1.0 - self.chi_l) * self.nu_d
+
+    @property
+    def K_g(self) -> float:
+        """Growth per step: t_g = R_max^3 dt / K_g, so K_g = R_max^3 dt / t_g."""
+        return self.R_max**3 * self.dt / self.t_g
+
+    def g(self, d0_eff: float) -> float:
+        """Support size g(d0) = 2 sqrt(L_f^2/4 + d0^2) of the elliptic potential."""
+        return 2.0 * math.sqrt(0.25 * self.L_f**2 + d0_eff**2)
+
+    @property
+    def pic_n(self) -> int:
+        """Number of PIC boxes per side: N_Omega = n^2 (38 x 38 for the paper)."""
+        return max(1, int(round(math.sqrt(self.N_omega))))
+
+    @property
+    def pic_spacing(self) -> float:
+        return self.box_length / self.pic_n
+
+    @property
+    def sample_area(self) -> float:
+        """S = |Omega| / N_Omega, the area attached to one insemination sample point."""
+        return self.domain_area / self.N_omega
+
+    # -------------------------------------------------------------- I/O helpers
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["snapshot_times"] = list(self.snapshot_times)
+        return d
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    @classmethod
+    def names(cls) -> list[str]:
+        return [f.name for f in fields(cls)]
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any] | None = None, **overrides) -> "Params":
+        """Build from a (partial) mapping: missing names take defaults, unknown names are refused."""
+        merged = dict(values or {})
+        merged.update(overrides)
+        known = {f.name: f for f in fields(cls)}
+        unknown = sorted(set(merged) - set(known))
+        if unknown:
+            import difflib
+
+            hints = []
+            for u in unknown:
+                close = difflib.get_close_matches(u, known, n=1)
+                hints.append(f"{u!r}" + (f" (did you mean {close[0]!r}?)" if close else ""))
+            raise ParameterError("unknown parameter name(s): " + ", ".join(hints))
+        clean = {}
+        for name, value in merged.items():
+            clean[name] = _coerce(known[name], value)
+        return cls(**clean)
+
+    def replace(self, **changes) -> "Params":
+        return Params.from_dict({**self.to_dict(), **changes})
+
+    @classmethod
+    def from_json(cls, text: str) -> "Params":
+        try:
+            values = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ParameterError(f"parameters are not valid JSON: {exc}") from None
+        if not isinstance(values, dict):
+            raise ParameterError("parameters JSON must be an object")
+        return cls.from_dict(values)
+
+
+def _coerce(f: dataclasses.Field, value: Any) -> Any:
+    """Convert a value (possibly a string from the CLI) to the field's type, or raise ParameterError."""
+    default = f.default
+    name = f.name
+    try:
+        if isinstance(default, bool):
+            if isinstance(value, str):
+                low = value.strip().lower()
+                if low in ("1", "true", "yes", "on"):
+                    return True
+                if low in ("0", "false", "no", "off"):
+                    return False
+                raise ValueError(value)
+            if isinstance(value, (bool, int)) and value in (0, 1):
+                return bool(value)
+            raise ValueError(value)
+        if isinstance(default, int):
+            if isinstance(value, bool):
+                raise ValueError(value)
+            if isinstance(value, str):
+                value = float(value)
+            if isinstance(value, float):
+                if not value.is_integer():
+                    raise ValueError(value)
+                value = int(value)
+            if not isinstance(value, int):
+                raise ValueError(value)
+            return int(value)
+        if isinstance(default, float):
+            if isinstance(value, bool):
+                raise ValueError(value)
+            out = float(value)
+            if not math.isfinite(out):
+                raise ValueError(value)
+            return out
+        if isinstance(default, tuple):
+            if isinstance(value, str):
+                value = [v for v in value.replace(",", " ").split() if v]
+            return tuple(sorted(float(v) for v in value))
+        if isinstance(default, str):
+            if not isinstance(value, str):
+                raise ValueError(value)
+            return value
+    except (TypeError, ValueError):
+        raise ParameterError(
+            f"parameter {name!r}: cannot use {value!r} (expected {type(default).__name__})"
+        ) from None
+    return value
+
+
+def parameter_table(params: Params | None = None) -> list[dict[str, Any]]:
+    """Rows (name, symbol, value, description, source, reason) for Table 1 and the docs."""
+    params = params or Params()
+    rows = []
+    for f in fields(Params):
+        rows.append(
+            {
+                "name": f.name,
+                "symbol": f.metadata.get("symbol", ""),
+                "value": getattr(params, f.name),
+                "description": f.metadata.get("desc", ""),
+                "source": f.metadata.get("source", "paper"),
+                "reason": f.metadata.get("reason", ""),
+            }
+        )
+    return rows
