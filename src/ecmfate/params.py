@@ -92,6 +92,9 @@ class Params:
     nu_d: float = _p(1e-3, "unlinking frequency per linked pair", symbol="nu_d")
     initial_link_fraction: float = _p(0.4, "probability that a crossing pair of the initial network is linked",
                                       symbol="")
+    relink_same_step: bool = _d(False, "a pair whose link broke in a step may relink in the same step",
+                                "not in the paper; False makes each pair a two-state Markov chain with one "
+                                "transition per step, P(unlink) = 1-exp(-nu_d dt), P(link) = 1-exp(-nu_l dt)")
     # ------------------------------------------------------ biological phenomena
     nu_f: float = _p(1.0, "fibre (diamond) insemination frequency nu_f* (grid value; Table 1 says 'adapted')",
                      symbol="nu_f*")
@@ -104,6 +107,14 @@ class Params:
                       "not in the paper (model-notes sec. 8.3)", symbol="rho_g")
     growth_noise: str = _d("per_cell", "'per_cell': eta drawn once at birth; 'per_step': redrawn every step",
                            "the paper does not say; per-cell gives heterogeneous growth speeds")
+    growth_mean_normalised: bool = _d(True, "use K_g/(1 + rho_g/2) in R^3 += K_g (1 + eta rho_g)",
+                                      "the paper calls K_g/dt the mean volumetric growth and R_max^3 dt/K_g the "
+                                      "mean growth time, which holds only if the noise has mean 0; with "
+                                      "eta ~ U[0,1] the literal rule grows 1 + rho_g/2 times faster "
+                                      "(model-notes sec. 8.3). False: the literal rule")
+    reject_inside_cells: bool = _d(True, "reject a cell insemination point inside an existing cell "
+                                   "(|X - X_j| < R_j + R_new) or overlapping a cell born in the same step",
+                                   "not in the paper; avoids coincident centres (model-notes sec. 8.2)")
     L_c0: float = _p(0.6, "critical gradient length", symbol="L_c^0")
     rho_s: float = _p(0.5, "critical agent density", symbol="rho_s")
     h_s: float = _p(0.1, "width of the smoothing function psi", symbol="h_s")
@@ -124,6 +135,14 @@ class Params:
     m_sph: float = _d(1.0, "SPH particle mass m_j", "not in the paper (model-notes sec. 8.5)", symbol="m_j")
     D_radius: float = _p(0.3, "radius L_f/4 of the ball of fibres entering D(X)", symbol="L_f/4")
     cfl: float = _p(0.5, "CFL constant C <= 1/2 of the SPH sub-steps", symbol="C")
+    sph_boundary_x: str = _d("periodic", "signal boundary in x: 'periodic' (like the mechanics) or 'neumann' "
+                             "(reflect at +-x_max, mirror ghost particles in the SPH sums)",
+                             "the paper says Neumann in x, periodic in y; but the tissue is periodic and "
+                             "x = +-x_max lies in intact tissue, so a wall there is artificial "
+                             "(model-notes sec. 8.5)")
+    sph_max_substeps: int = _d(10000, "cap on the SPH CFL sub-steps in one mechanical step",
+                               "numerical safety only; reaching it emits a RuntimeWarning and drops the rest "
+                               "of the step's transport")
     # ------------------------------------------------------------------ numerics
     domain_area: float = _p(1300.0, "area of the periodic square domain (2.6 mm^2)", symbol="|Omega|")
     N_omega: int = _p(1444, "number of PIC boxes (and sample points per step)", symbol="N_Omega")
@@ -133,6 +152,9 @@ class Params:
     t_homeostasis: float = _d(40.0, "duration of the homeostasis phase (t_ref)",
                               "not in the paper: cells are born within ~3 t_ref and reach R_max ~20 t_ref "
                               "later (model-notes sec. 9.1)", symbol="t_hom")
+    homeostasis_cell_cap: bool = _d(True, "stop cell insemination during homeostasis at n_cells_target cells",
+                                    "the paper gives N_a = 190 as an outcome but not the mechanism; nu_a(X) alone "
+                                    "keeps inseminating (model-notes sec. 9.1 fallback)")
     t_reconstruction: float = _p(80.0, "duration of the reconstruction phase after the injury (t_ref)")
     record_every: int = _d(1, "write one time-series row every this many steps", "output size only")
     snapshot_every: float = _d(10.0, "regular snapshot interval (t_ref)", "output size only")
@@ -179,6 +201,10 @@ class Params:
             raise ParameterError(f"parameter 'pair_count' must be 'unordered' or 'ordered', got {self.pair_count!r}")
         if self.growth_noise not in ("per_cell", "per_step"):
             raise ParameterError(f"parameter 'growth_noise' must be 'per_cell' or 'per_step', got {self.growth_noise!r}")
+        if self.sph_boundary_x not in ("periodic", "neumann"):
+            raise ParameterError(f"parameter 'sph_boundary_x' must be 'periodic' or 'neumann', got {self.sph_boundary_x!r}")
+        if self.sph_max_substeps < 1:
+            raise ParameterError("parameter 'sph_max_substeps' must be >= 1")
         if self.record_every < 1:
             raise ParameterError("parameter 'record_every' must be >= 1")
         if self.box_length < 4 * max(self.L_f, self.R_max * 2 + 2 * self.d0):

@@ -1,0 +1,38 @@
+# Two set-up commands (README "Quick start"):
+#   make figures   creates .venv and rebuilds every figure with `snakemake --cores 2`
+#   make test      creates .venv and runs the test suite (unit tests + smoke workflow)
+PYTHON ?= python3
+VENV   ?= .venv
+BIN     = $(VENV)/bin
+CORES  ?= 2
+export NUMBA_CACHE_DIR ?= $(CURDIR)/.numba_cache
+export MPLBACKEND = Agg
+
+.PHONY: venv figures test test-fast bench lint clean
+
+$(BIN)/ecmfate: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[test,video,report]'
+	touch $@
+
+venv: $(BIN)/ecmfate
+
+figures: venv
+	$(BIN)/snakemake --cores $(CORES)
+
+test: venv
+	$(BIN)/python -m pytest -q
+
+test-fast: venv
+	$(BIN)/python -m pytest -q -m "not slow"
+
+bench: venv
+	$(BIN)/python benchmarks/bench_mechanics.py
+	$(BIN)/python benchmarks/bench_quantifiers.py
+
+lint: venv
+	$(BIN)/ruff check src tests workflow benchmarks
+
+clean:
+	rm -rf .snakemake .numba_cache .pytest_cache

@@ -1,0 +1,204 @@
+"""Command-line interface: ``ecmfate <command> ...``.
+
+Every command takes ``--set NAME=VALUE`` (repeatable) to override a parameter. Errors are
+reported as one line on stderr with a non-zero exit status.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+__all__ = ["main"]
+
+
+class CLIError(Exception):
+    """An error reported to the user as one line."""
+
+
+def _overrides(pairs: list[str] | None) -> dict[str, str]:
+    out = {}
+    for item in pairs or []:
+        name, sep, value = item.partition("=")
+        if not sep or not name.strip():
+            raise CLIError(f"--set expects NAME=VALUE, got {item!r}")
+        out[name.strip()] = value.strip()
+    return out
+
+
+def _params(base=None, sets=None, **named):
+    from .params import Params
+
+    values = base.to_dict() if base is not None else {}
+    values.update({k: v for k, v in named.items() if v is not None})
+    values.update(_overrides(sets))
+    return Params.from_dict(values)
+
+
+def _add_common(p: argparse.ArgumentParser, output=True, seed=False):
+    p.add_argument("--set", action="append", metavar="NAME=VALUE", default=[],
+                   help="override a model parameter (repeatable), e.g. --set dt=0.02")
+    if output:
+        p.add_argument("-o", "--output", required=True, type=Path, help="output HDF5 file")
+    if seed:
+        p.add_argument("--seed", type=int, required=True, help="root random seed (non-negative integer)")
+
+
+def _cmd_init(args):
+    from . import io, protocols
+
+    params = _params(sets=args.set)
+    io.check_writable(args.output)
+    tissue = protocols.initial_network(params, args.seed)
+    io.write_run(args.output, params, [tissue], protocols.timeseries_of([tissue], params, relax_infos=None),
+                 io.provenance(seed=args.seed))
+
+
+def _cmd_relax(args):
+    from . import io, mechanics, protocols
+
+    tissue, file_params = io.read_snapshot(args.input, -1)
+    params = _params(file_params, args.set)
+    io.check_writable(args.output)
+    relaxed, info = mechanics.relax(tissue, params)
+    io.write_run(args.output, params, [relaxed], protocols.timeseries_of([relaxed], params, relax_infos=[info]),
+                 io.provenance(seed=None, source=str(args.input)))
+
+
+def _cmd_info(args):
+    from . import io
+
+    run = io.read_run(args.input)
+    p = run.params
+    print(f"{args.input}: {io.FORMAT}, written by ecmfate {run.version}")
+    prov = run.provenance
+    print(f"  seed {prov.get('seed')}, git {prov.get('git_commit')}, created {prov.get('created')}")
+    print(f"  domain {p.domain_area:g} (side {p.box_length:.4g}), chi_l {p.chi_l:g}, nu_d {p.nu_d:g}, "
+          f"nu_f {p.nu_f:g}, P_f {p.P_f:g}, nu_D {p.nu_D:g}, dt {p.dt:g}")
+    print(f"  {len(run.snapshots)} snapshot(s):")
+    for i, s in enumerate(run.snapshots):
+        print(f"    {i:5d}  t={s.t:9.3f}  {s.phase:<14s} cells {s.n_cells:5d}  fibres {s.n_fibers:5d} "
+              f"(new {int(s.is_new.sum())})  links {s.n_links:5d}  signals {s.n_signals:5d}")
+    if run.timeseries:
+        n = len(next(iter(run.timeseries.values())))
+        print(f"  time series: {n} row(s) of {', '.join(run.timeseries)}")
+
+
+def _cmd_homeostasis(args):
+    from . import io, protocols
+
+    params = _params(sets=args.set, chi_l=args.chi_l, nu_d=args.nu_d)
+    io.check_writable(args.output)
+    run = protocols.homeostasis(params, args.seed, progress=True)
+    io.write_run(args.output, params, run.snapshots, run.timeseries, io.provenance(seed=args.seed))
+
+
+def _cmd_injure(args):
+    from . import io, protocols
+
+    tissue, file_params = io.read_snapshot(args.input, -1)
+    params = _params(file_params, args.set)
+    io.check_writable(args.output)
+    snaps = protocols.injure(tissue, params)
+    io.write_run(args.output, params, snaps, protocols.timeseries_of(snaps, params, relax_infos=None),
+                 io.provenance(seed=None, source=str(args.input)))
+
+
+def _cmd_reconstruct(args):
+    from . import io, protocols
+
+    tissue, file_params = io.read_snapshot(args.input, -1)
+    pre, _ = io.read_snapshot(args.input, 0)
+    params = _params(file_params, args.set, nu_f=args.nu_f, P_f=args.P_f, nu_D=args.nu_D)
+    io.check_writable(args.output)
+    run = protocols.reconstruct(pre, tissue, params, args.seed, progress=True)
+    io.write_run(args.output, params, run.snapshots, run.timeseries,
+                 io.provenance(seed=args.seed, source=str(args.input)))
+
+
+def _cmd_quantify(args):
+    from . import io, quantifiers
+
+    run = io.read_run(args.input)
+    if not run.snapshots:
+        raise CLIError(f"{args.input}: the file holds no snapshots")
+    params = _params(run.params, args.set)
+    table = quantifiers.quantify_snapshots(run.snapshots, params)
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    tmp = args.output.with_name(f".{args.output.name}.tmp")
+    table.to_csv(tmp, index=False, na_rep="")
+    tmp.replace(args.output)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+
+    parser = argparse.ArgumentParser(prog="ecmfate", description="Individual-based model of adipose tissue repair "
+                                     "(Peurichard et al. 2019).")
+    parser.add_argument("--version", action="version", version=f"ecmfate {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("init", help="write the initial random fibre network")
+    _add_common(p, seed=True)
+    p.set_defaults(func=_cmd_init)
+
+    p = sub.add_parser("relax", help="relax the last snapshot of a file to its constrained energy minimum")
+    p.add_argument("input", type=Path)
+    _add_common(p)
+    p.set_defaults(func=_cmd_relax)
+
+    p = sub.add_parser("info", help="summarise a file")
+    p.add_argument("input", type=Path)
+    p.add_argument("--set", action="append", default=[], help=argparse.SUPPRESS)
+    p.set_defaults(func=_cmd_info)
+
+    p = sub.add_parser("homeostasis", help="grow a tissue at equilibrium from the initial network")
+    p.add_argument("--chi-l", type=float, dest="chi_l", help="link fraction chi_l")
+    p.add_argument("--nu-d", type=float, dest="nu_d", help="unlinking frequency nu_d")
+    _add_common(p, seed=True)
+    p.set_defaults(func=_cmd_homeostasis)
+
+    p = sub.add_parser("injure", help="remove the central band |x| <= x_max/2 of the last snapshot")
+    p.add_argument("input", type=Path)
+    _add_common(p)
+    p.set_defaults(func=_cmd_injure)
+
+    p = sub.add_parser("reconstruct", help="run the repair phase from an injured tissue")
+    p.add_argument("input", type=Path, help="file written by 'ecmfate injure'")
+    p.add_argument("--nu-f", type=float, dest="nu_f", help="fibre insemination frequency nu_f*")
+    p.add_argument("--P-f", type=float, dest="P_f", help="linking probability of new fibres P_f")
+    p.add_argument("--nu-D", type=float, dest="nu_D", help="signal death frequency nu_D*")
+    _add_common(p, seed=True)
+    p.set_defaults(func=_cmd_reconstruct)
+
+    p = sub.add_parser("quantify", help="structural quantifiers of every snapshot, as CSV")
+    p.add_argument("input", type=Path)
+    p.add_argument("-o", "--output", required=True, type=Path, help="output CSV file")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="override a parameter")
+    p.set_defaults(func=_cmd_quantify)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    from .io import FileFormatError
+    from .params import ParameterError
+
+    try:
+        args.func(args)
+    except (CLIError, ParameterError, FileFormatError, OSError, ValueError) as exc:
+        print(f"ecmfate {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except RuntimeError as exc:  # RelaxError and other numerical failures
+        print(f"ecmfate {args.command}: error: {exc}", file=sys.stderr)
+        return 3
+    except KeyboardInterrupt:
+        print(f"ecmfate {args.command}: interrupted; no output written", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,293 @@
+"""Self-describing HDF5 files (h5py), written atomically.
+
+Layout (format ``ecmfate-tissue/1``)::
+
+    /  attrs: format, ecmfate_version, params (JSON of every parameter used),
+              provenance (JSON: git commit, python/numpy/numba/h5py versions, command line, seed, ...)
+    /snapshots/00000, 00001, ...  attrs: t (t_ref), phase ("initial"|"homeostasis"|"injured"|"reconstruction")
+         cells/X (n,2) f8   cells/R (n,) f8   cells/eta (n,) f8 (growth noise drawn at birth)
+         fibers/Y (m,2) f8  fibers/theta (m,) f8  fibers/is_new (m,) bool  fibers/W_cell (m,) f8
+         links/pairs (l,2) i8   links/ell (l,2) f8
+         signals/Z (s,2) f8
+    /timeseries/<name>  1-D datasets of equal length: t, n_cells, n_fibers, n_links, n_signals,
+         energy, max_overlap, max_link_error, relax_iterations (and possibly more)
+
+A file is written to a temporary name in the target folder and renamed into place once
+complete, so an interrupted job never leaves a file that looks finished. Datasets are
+written without HDF5 timestamps, so the same run gives the same dataset bytes.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Iterable, Mapping
+
+import numpy as np
+
+from .params import ParameterError, Params
+from .state import PHASES, Tissue
+
+__all__ = [
+    "FORMAT", "FileFormatError", "Run", "write_run", "read_run", "read_params", "read_snapshot",
+    "snapshot_count", "provenance", "check_writable", "TIMESERIES_COLUMNS",
+]
+
+FORMAT_NAME = "ecmfate-tissue"
+FORMAT_VERSION = 1
+FORMAT = f"{FORMAT_NAME}/{FORMAT_VERSION}"
+TIMESERIES_COLUMNS = ("t", "n_cells", "n_fibers", "n_links", "n_signals", "energy", "max_overlap",
+                      "max_link_error", "relax_iterations")
+
+_SNAPSHOT_LAYOUT = {
+    "cells/X": ("X", 2), "cells/R": ("R", 1), "cells/eta": ("eta", 1),
+    "fibers/Y": ("Y", 2), "fibers/theta": ("theta", 1), "fibers/is_new": ("is_new", 1), "fibers/W_cell": ("W_cell", 1),
+    "links/pairs": ("pairs", 2), "links/ell": ("ell", 2),
+    "signals/Z": ("Z", 2),
+}
+_OPTIONAL = {"cells/eta"}
+
+
+class FileFormatError(ValueError):
+    """A file that is missing, unreadable, not HDF5, or not in the expected layout."""
+
+
+@dataclass
+class Run:
+    """Everything one file holds."""
+
+    params: Params
+    snapshots: list[Tissue] = field(default_factory=list)
+    timeseries: dict[str, np.ndarray] = field(default_factory=dict)
+    provenance: dict = field(default_factory=dict)
+    version: str = ""
+
+
+# ------------------------------------------------------------------ provenance
+def _git_commit() -> str:
+    here = Path(__file__).resolve().parent
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5)
+        if out.returncode != 0:
+            return "unknown"
+        commit = out.stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
+                               capture_output=True, text=True, timeout=5)
+        return commit + ("-dirty" if dirty.stdout.strip() else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def provenance(seed=None, command: Iterable[str] | None = None, **extra) -> dict:
+    """Provenance record stored with every file (the ``created`` timestamp is the only
+    entry that differs between two identical runs)."""
+    import h5py
+    import numba
+
+    from . import MODEL_VERSION, __version__
+
+    rec = {
+        "ecmfate_version": __version__,
+        "model_version": MODEL_VERSION,
+        "git_commit": _git_commit(),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "numba": numba.__version__,
+        "h5py": h5py.__version__,
+        "platform": platform.platform(),
+        "command": list(sys.argv if command is None else command),
+        "seed": seed,
+        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+    }
+    rec.update(extra)
+    return rec
+
+
+# ---------------------------------------------------------------------- write
+def check_writable(path: str | os.PathLike) -> Path:
+    """Fail early (before any simulation work) when ``path`` cannot be written."""
+    path = Path(path)
+    folder = path.parent if str(path.parent) else Path(".")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OSError(f"cannot create output folder {str(folder)!r}: {exc.strerror}") from None
+    if not folder.is_dir():
+        raise OSError(f"output folder {str(folder)!r} is not a directory")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".probe", dir=folder)
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as exc:
+        raise OSError(f"output folder {str(folder)!r} is not writable: {exc.strerror}") from None
+    if path.exists() and path.is_dir():
+        raise OSError(f"output path {str(path)!r} is a directory")
+    return path
+
+
+def _write_snapshot(group, tissue: Tissue) -> None:
+    group.attrs["t"] = float(tissue.t)
+    group.attrs["phase"] = tissue.phase
+    arrays = tissue.arrays()
+    for key, (attr, _) in _SNAPSHOT_LAYOUT.items():
+        group.create_dataset(key, data=arrays[attr], track_times=False)
+
+
+def write_run(path, params: Params, snapshots: Iterable[Tissue], timeseries: Mapping[str, np.ndarray] | None = None,
+              prov: Mapping | None = None) -> Path:
+    """Write a complete file atomically (temporary file in the same folder, then rename)."""
+    import h5py
+
+    from . import __version__
+
+    path = check_writable(path)
+    timeseries = dict(timeseries or {})
+    lengths = {k: len(np.asarray(v)) for k, v in timeseries.items()}
+    if len(set(lengths.values())) > 1:
+        raise ValueError(f"time series have unequal lengths: {lengths}")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        with h5py.File(tmp, "w", track_order=True) as f:
+            f.attrs["format"] = FORMAT
+            f.attrs["ecmfate_version"] = __version__
+            f.attrs["params"] = params.to_json()
+            f.attrs["provenance"] = json.dumps(dict(prov or provenance()), sort_keys=True, default=str)
+            snaps = f.create_group("snapshots", track_order=True)
+            for i, tissue in enumerate(snapshots):
+                _write_snapshot(snaps.create_group(f"{i:05d}"), tissue)
+            ts = f.create_group("timeseries", track_order=True)
+            for name, values in timeseries.items():
+                ts.create_dataset(name, data=np.asarray(values), track_times=False)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+    return path
+
+
+# ----------------------------------------------------------------------- read
+def _open(path):
+    import h5py
+
+    path = Path(path)
+    if not path.exists():
+        raise FileFormatError(f"{path}: no such file")
+    if path.is_dir():
+        raise FileFormatError(f"{path}: is a directory, not an ecmfate file")
+    if path.stat().st_size == 0:
+        raise FileFormatError(f"{path}: empty file")
+    try:
+        f = h5py.File(path, "r")
+    except OSError:
+        raise FileFormatError(f"{path}: not a readable HDF5 file (truncated, or another format)") from None
+    try:
+        fmt = f.attrs.get("format")
+        if isinstance(fmt, bytes):
+            fmt = fmt.decode()
+        if fmt is None:
+            raise FileFormatError(f"{path}: not an ecmfate file (no 'format' attribute)")
+        name, _, ver = str(fmt).partition("/")
+        if name != FORMAT_NAME or not ver.isdigit():
+            raise FileFormatError(f"{path}: unknown format {fmt!r}, expected {FORMAT!r}")
+        if int(ver) > FORMAT_VERSION:
+            raise FileFormatError(f"{path}: written in format {fmt!r}, newer than this ecmfate reads ({FORMAT!r}); "
+                                  "upgrade ecmfate")
+        if int(ver) < FORMAT_VERSION:
+            raise FileFormatError(f"{path}: old format {fmt!r}; this ecmfate reads {FORMAT!r}")
+        for grp in ("snapshots", "timeseries"):
+            if grp not in f:
+                raise FileFormatError(f"{path}: missing group '/{grp}'")
+    except BaseException:
+        f.close()
+        raise
+    return f
+
+
+def _params_from(f, path) -> Params:
+    raw = f.attrs.get("params")
+    if raw is None:
+        raise FileFormatError(f"{path}: missing attribute 'params'")
+    try:
+        return Params.from_json(raw if isinstance(raw, str) else raw.decode())
+    except ParameterError as exc:
+        raise FileFormatError(f"{path}: {exc}") from None
+
+
+def _read_snapshot(group, name, box_length, path) -> Tissue:
+    kw = {}
+    for key, (attr, _) in _SNAPSHOT_LAYOUT.items():
+        if key not in group:
+            if key in _OPTIONAL:
+                continue
+            raise FileFormatError(f"{path}: snapshot {name} lacks dataset '{key}'")
+        kw[attr] = group[key][()]
+    phase = group.attrs.get("phase", "")
+    if isinstance(phase, bytes):
+        phase = phase.decode()
+    if phase not in PHASES:
+        raise FileFormatError(f"{path}: snapshot {name} has unknown phase {phase!r}")
+    if "t" not in group.attrs:
+        raise FileFormatError(f"{path}: snapshot {name} lacks attribute 't'")
+    try:
+        return Tissue(box_length=box_length, t=float(group.attrs["t"]), phase=phase, **kw)
+    except ValueError as exc:
+        raise FileFormatError(f"{path}: snapshot {name} is inconsistent: {exc}") from None
+
+
+def read_params(path) -> Params:
+    with _open(path) as f:
+        return _params_from(f, path)
+
+
+def snapshot_count(path) -> int:
+    with _open(path) as f:
+        return len(f["snapshots"])
+
+
+def read_snapshot(path, index: int = -1) -> tuple[Tissue, Params]:
+    """One snapshot (default: the last) and the file's parameters."""
+    with _open(path) as f:
+        params = _params_from(f, path)
+        names = sorted(f["snapshots"])
+        if not names:
+            raise FileFormatError(f"{path}: the file holds no snapshots")
+        try:
+            name = names[index]
+        except IndexError:
+            raise FileFormatError(f"{path}: no snapshot {index} (the file has {len(names)})") from None
+        try:
+            return _read_snapshot(f["snapshots"][name], name, params.box_length, path), params
+        except (OSError, KeyError) as exc:
+            raise FileFormatError(f"{path}: snapshot {name} is unreadable: {exc}") from None
+
+
+def read_run(path) -> Run:
+    """Read a whole file (all snapshots and time series)."""
+    with _open(path) as f:
+        params = _params_from(f, path)
+        try:
+            snaps = [_read_snapshot(f["snapshots"][n], n, params.box_length, path) for n in sorted(f["snapshots"])]
+            ts = {name: f["timeseries"][name][()] for name in f["timeseries"]}
+        except (OSError, KeyError) as exc:
+            raise FileFormatError(f"{path}: unreadable content: {exc}") from None
+        try:
+            prov = json.loads(f.attrs.get("provenance", "{}"))
+        except (TypeError, json.JSONDecodeError):
+            prov = {}
+        version = f.attrs.get("ecmfate_version", "")
+        version = version.decode() if isinstance(version, bytes) else str(version)
+    lengths = {len(v) for v in ts.values()}
+    if len(lengths) > 1:
+        raise FileFormatError(f"{path}: time series have unequal lengths")
+    return Run(params=params, snapshots=snaps, timeseries=ts, provenance=prov, version=version)

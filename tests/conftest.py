@@ -1,0 +1,49 @@
+import os
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+from ecmfate.neighbours import crossing_pairs  # noqa: E402
+from ecmfate.params import Params  # noqa: E402
+from ecmfate.state import Tissue  # noqa: E402
+
+
+@pytest.fixture
+def small_params():
+    """A small periodic domain (side 12) with the paper's densities."""
+    return Params(domain_area=144.0, n_fibers=177, N_omega=169)
+
+
+def random_tissue(params: Params, seed: int = 0, n_cells: int = 10, link_prob: float = 0.4,
+                  n_signals: int = 0) -> Tissue:
+    """A random tissue with agents across the periodic boundary (cells non-overlapping)."""
+    rng = np.random.default_rng(seed)
+    L = params.box_length
+    m = params.n_fibers
+    Y = rng.uniform(-L / 2, L / 2, (m, 2))
+    theta = rng.uniform(-np.pi / 2, np.pi / 2, m)
+    X, R = [], []
+    tries = 0
+    while len(X) < n_cells and tries < 10000:
+        tries += 1
+        x = rng.uniform(-L / 2, L / 2, 2)
+        r = rng.uniform(0.2, params.R_max)
+        ok = True
+        for xj, rj in zip(X, R):
+            d = x - xj
+            d -= L * np.round(d / L)
+            if np.hypot(*d) < r + rj + 1e-3:
+                ok = False
+                break
+        if ok:
+            X.append(x)
+            R.append(r)
+    t = Tissue(box_length=L, X=np.array(X).reshape(-1, 2), R=np.array(R), eta=rng.random(len(X)), Y=Y,
+               theta=theta, is_new=rng.random(m) < 0.3, W_cell=rng.uniform(params.W0, params.W1, m),
+               Z=rng.uniform(-L / 2, L / 2, (n_signals, 2)))
+    pairs, s, tt = crossing_pairs(Y, theta, params.L_f, L)
+    take = rng.random(len(pairs)) < link_prob
+    t.add_links(pairs[take], np.stack([s[take], tt[take]], 1))
+    return t

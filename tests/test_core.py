@@ -1,0 +1,289 @@
+"""Parameters, tissue state, HDF5 I/O, neighbour search and seeds."""
+
+import json
+import math
+
+import h5py
+import numpy as np
+import pytest
+from conftest import random_tissue
+
+from ecmfate import io, rng
+from ecmfate.neighbours import (
+    cross_pairs_within,
+    cross_pairs_within_brute,
+    crossing_pairs,
+    crossing_pairs_brute,
+    pairs_within,
+    pairs_within_brute,
+    segment_intersections,
+    segment_intersections_brute,
+)
+from ecmfate.params import ParameterError, Params, parameter_table
+from ecmfate.state import Tissue, wrap_angles, wrap_positions
+
+
+# ----------------------------------------------------------------- parameters
+def test_table1_defaults():
+    p = Params()
+    assert (p.domain_area, p.n_fibers, p.L_f, p.d0, p.W0, p.W1, p.W_ff, p.R_max, p.R_new) == (
+        1300.0, 1600, 1.2, 0.4, 10.0, 15.0, 5.0, 0.66, 0.1)
+    assert (p.nu_R, p.nu_D, p.nu_a, p.N_omega, p.L_c0, p.rho_s, p.h_s) == (20.0, 0.5, 0.2, 1444, 0.6, 0.5, 0.1)
+    assert math.isclose(p.box_length, math.sqrt(1300))
+    assert math.isclose(p.g(0.8), 2.0)
+    assert p.pic_n == 38
+    assert math.isclose(p.nu_l, 0.1 / 0.9 * 1e-3)
+    assert math.isclose(p.K_g * p.t_g / p.dt, p.R_max**3)
+
+
+def test_unknown_values_are_marked():
+    rows = {r["name"]: r for r in parameter_table()}
+    for name in ("c1", "rho_g", "rho0", "rho_R_star", "d0_sph", "dt", "t_homeostasis", "W_cell_law"):
+        assert rows[name]["source"] == "default" and rows[name]["reason"], name
+    for name in ("R_max", "L_f", "W0", "nu_a", "domain_area"):
+        assert rows[name]["source"] == "paper", name
+
+
+def test_from_dict_partial_and_strings():
+    p = Params.from_dict({"dt": "0.02", "n_fibers": "100", "repel_linked": "false", "snapshot_times": "1, 0.5"})
+    assert p.dt == 0.02 and p.n_fibers == 100 and p.repel_linked is False and p.snapshot_times == (0.5, 1.0)
+    assert p.W0 == 10.0
+
+
+@pytest.mark.parametrize("bad, word", [
+    ({"nu_ff": 1.0}, "nu_ff"), ({"dt": -1}, "dt"), ({"P_f": 1.5}, "P_f"), ({"n_fibers": 1.5}, "n_fibers"),
+    ({"dt": "abc"}, "dt"), ({"chi_l": 1.0}, "chi_l"), ({"W_cell_law": "x"}, "W_cell_law"),
+])
+def test_bad_parameters_name_the_key(bad, word):
+    with pytest.raises(ParameterError, match=word):
+        Params.from_dict(bad)
+
+
+def test_misspelt_parameter_suggests():
+    with pytest.raises(ParameterError, match="did you mean 'nu_f'"):
+        Params.from_dict({"nu_ff": 1})
+
+
+def test_json_round_trip():
+    p = Params(dt=0.02, chi_l=0.35)
+    assert Params.from_json(p.to_json()) == p
+
+
+# ---------------------------------------------------------------------- state
+def test_wrap_angles_flips_ell():
+    p = Params(domain_area=144.0, n_fibers=150)
+    t = random_tissue(p, 1)
+    assert t.n_links > 5
+    before = t.link_points()
+    theta0, ell0 = t.theta.copy(), t.ell.copy()
+    # the same geometry written with angles outside [-pi/2, pi/2): omega flips for odd k, and so must ell
+    k = np.random.default_rng(0).integers(-3, 4, t.n_fibers)
+    t.theta = t.theta + np.pi * k
+    odd = (k % 2) != 0
+    t.ell[:, 0] = np.where(odd[t.pairs[:, 0]], -t.ell[:, 0], t.ell[:, 0])
+    t.ell[:, 1] = np.where(odd[t.pairs[:, 1]], -t.ell[:, 1], t.ell[:, 1])
+    assert odd.any()
+    t.Y = t.Y + 3 * t.box_length
+    t.canonicalise()
+    assert np.allclose(t.theta, theta0, atol=1e-12) and np.array_equal(t.ell, ell0)
+    assert np.all(t.theta >= -np.pi / 2) and np.all(t.theta < np.pi / 2)
+    assert np.all(np.abs(t.Y) <= t.box_length / 2)
+    d = t.link_points() - before
+    d -= t.box_length * np.round(d / t.box_length)
+    assert np.abs(d).max() < 1e-9
+    assert t.link_errors().max() < 1e-9
+
+
+def test_wrap_helpers():
+    w, f = wrap_angles(np.array([np.pi / 2, -np.pi / 2, 0.1 + np.pi, 0.1 + 2 * np.pi]))
+    assert np.allclose(w, [-np.pi / 2, -np.pi / 2, 0.1, 0.1]) and list(f) == [True, False, True, False]
+    P = wrap_positions(np.array([[5.0, -5.0], [-5.0, 4.999]]), 10.0)
+    assert np.all(P >= -5) and np.all(P < 5)
+
+
+def test_remove_fibers_reindexes_links():
+    p = Params(domain_area=144.0, n_fibers=150)
+    t = random_tissue(p, 2)
+    pts = t.link_points()
+    rm = np.zeros(t.n_fibers, bool)
+    rm[::3] = True
+    keep_link = ~(rm[t.pairs[:, 0]] | rm[t.pairs[:, 1]])
+    t.remove_fibers(rm)
+    assert t.n_fibers == 150 - rm.sum() and t.n_links == keep_link.sum()
+    assert np.allclose(t.link_points(), pts[keep_link]) and t.link_errors().max() < 1e-9
+    t.check_shapes()
+
+
+def test_add_links_orders_pairs():
+    t = Tissue(box_length=10, Y=np.zeros((3, 2)), theta=np.zeros(3))
+    t.add_links([[2, 0]], [[0.1, 0.2]])
+    assert t.pairs.tolist() == [[0, 2]] and t.ell.tolist() == [[0.2, 0.1]]
+    with pytest.raises(ValueError):
+        t.add_links([[1, 1]], [[0, 0]])
+
+
+# ----------------------------------------------------------- neighbour search
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("cutoff", [0.7, 1.3, 2.9])
+def test_pairs_within_vs_brute(seed, cutoff):
+    rng_ = np.random.default_rng(seed)
+    L = 12.0
+    P = wrap_positions(rng_.uniform(-L / 2, L / 2, (300, 2)), L)
+    P[:10, 0] = L / 2 - 1e-9  # agents on the periodic seam
+    P = wrap_positions(P, L)
+    a = {tuple(x) for x in pairs_within(P, L, cutoff)}
+    b = {tuple(x) for x in pairs_within_brute(P, L, cutoff)}
+    assert a == b and len(a) > 0
+    Q = wrap_positions(rng_.uniform(-L / 2, L / 2, (80, 2)), L)
+    c = {tuple(x) for x in cross_pairs_within(Q, P, L, cutoff)}
+    d = {tuple(x) for x in cross_pairs_within_brute(Q, P, L, cutoff)}
+    assert c == d
+
+
+def test_pairs_small_box_and_errors():
+    P = np.array([[0.0, 0.0], [1.0, 0.0], [-1.9, 0.0]])
+    assert {tuple(x) for x in pairs_within(P, 4.0, 1.5)} == {(0, 1), (1, 2)}  # 1 -> 2 through the seam
+    assert len(pairs_within(np.zeros((0, 2)), 10.0, 1.0)) == 0
+    with pytest.raises(ValueError, match="half the box"):
+        pairs_within(P, 4.0, 2.5)
+
+
+def test_segment_intersection_hand_case():
+    # a horizontal and a vertical fibre crossing at (0.2, 0): s = 0.2 along fibre 0, t = -0.3 along fibre 1
+    Y = np.array([[0.0, 0.0], [0.2, 0.3], [5.0, 5.0]])
+    th = np.array([0.0, np.pi / 2 - 1e-12, 0.0])
+    hit, s, t = segment_intersections(Y, th, 1.2, 20.0, np.array([[0, 1], [0, 2]]))
+    assert hit.tolist() == [True, False]
+    assert np.isclose(s[0], 0.2) and np.isclose(t[0], -0.3)
+
+
+def test_crossings_vs_brute():
+    p = Params()
+    g = np.random.default_rng(3)
+    L = p.box_length
+    Y = g.uniform(-L / 2, L / 2, (1600, 2))
+    th = g.uniform(-np.pi / 2, np.pi / 2, 1600)
+    a, s, t = crossing_pairs(Y, th, p.L_f, L)
+    b, s2, t2 = crossing_pairs_brute(Y, th, p.L_f, L)
+    order_a, order_b = np.lexsort(a.T[::-1]), np.lexsort(b.T[::-1])
+    assert np.array_equal(a[order_a], b[order_b])
+    assert np.allclose(s[order_a], s2[order_b], rtol=1e-12) and np.allclose(t[order_a], t2[order_b], rtol=1e-12)
+    # the paper-size network has ~1.13 crossings per fibre: (N_f - 1) 2 L_f^2 / (pi |Omega|) per fibre
+    expected = 1600 * 1599 * 2 * p.L_f**2 / (np.pi * p.domain_area) / 2
+    assert abs(len(a) - expected) < 4 * np.sqrt(expected)
+    cand = pairs_within(Y, L, p.L_f)
+    h1, s1, t1 = segment_intersections(Y, th, p.L_f, L, cand)
+    h2, s2, t2 = segment_intersections_brute(Y, th, p.L_f, L, cand)
+    assert np.array_equal(h1, h2) and np.allclose(s1, s2, rtol=1e-12)
+
+
+# ------------------------------------------------------------------------ seeds
+def test_streams_depend_only_on_seed_stage_params():
+    a = rng.stream(3, "reconstruction", "x").random(4)
+    assert np.array_equal(a, rng.stream(3, "reconstruction", "x").random(4))
+    assert not np.array_equal(a, rng.stream(4, "reconstruction", "x").random(4))
+    assert not np.array_equal(a, rng.stream(3, "reconstruction", "y").random(4))
+    assert not np.array_equal(a, rng.stream(3, "homeostasis", "x").random(4))
+    with pytest.raises(ValueError):
+        rng.stream(-1, "x")
+
+
+# -------------------------------------------------------------------------- I/O
+def test_io_round_trip(tmp_path, small_params):
+    t0 = random_tissue(small_params, 5, n_signals=7)
+    t1 = t0.with_phase("homeostasis", t=3.5)
+    ts = {"t": np.array([0.0, 3.5]), "energy": np.array([1.0, 2.0])}
+    path = io.write_run(tmp_path / "a.h5", small_params, [t0, t1], ts, io.provenance(seed=11))
+    run = io.read_run(path)
+    assert run.params == small_params
+    assert len(run.snapshots) == 2 and run.snapshots[0].identical_to(t0) and run.snapshots[1].identical_to(t1)
+    assert np.array_equal(run.timeseries["energy"], ts["energy"])
+    assert run.provenance["seed"] == 11 and "numba" in run.provenance and "git_commit" in run.provenance
+    with h5py.File(path) as f:
+        assert f.attrs["format"] == "ecmfate-tissue/1"
+        assert f["snapshots/00001"].attrs["phase"] == "homeostasis"
+        for key in ("cells/X", "cells/R", "fibers/Y", "fibers/theta", "fibers/is_new", "fibers/W_cell",
+                    "links/pairs", "links/ell", "signals/Z"):
+            assert key in f["snapshots/00000"], key
+        assert f["snapshots/00000/links/pairs"].dtype == np.int64
+        assert f["snapshots/00000/fibers/is_new"].dtype == bool
+    last, p = io.read_snapshot(path)
+    assert last.identical_to(t1) and p == small_params
+    assert not list(tmp_path.glob(".*tmp"))
+
+
+def test_io_partial_params_take_defaults(tmp_path, small_params):
+    path = io.write_run(tmp_path / "a.h5", small_params, [random_tissue(small_params)], {})
+    with h5py.File(path, "r+") as f:
+        f.attrs["params"] = json.dumps({"domain_area": 144.0, "n_fibers": 177})
+    assert io.read_params(path) == Params(domain_area=144.0, n_fibers=177)
+
+
+def _corrupt(path, how):
+    if how == "unknown_param":
+        with h5py.File(path, "r+") as f:
+            f.attrs["params"] = json.dumps({"domain_area": 144.0, "bogus": 1})
+    elif how == "truncated":
+        data = path.read_bytes()
+        path.write_bytes(data[: len(data) // 2])
+    elif how == "empty":
+        path.write_bytes(b"")
+    elif how == "not_hdf5":
+        path.write_text("hello\n")
+    elif how == "wrong_format":
+        with h5py.File(path, "r+") as f:
+            f.attrs["format"] = "something-else/1"
+    elif how == "newer":
+        with h5py.File(path, "r+") as f:
+            f.attrs["format"] = "ecmfate-tissue/2"
+    elif how == "missing_group":
+        with h5py.File(path, "r+") as f:
+            del f["timeseries"]
+    elif how == "missing_dataset":
+        with h5py.File(path, "r+") as f:
+            del f["snapshots/00000/fibers/theta"]
+
+
+@pytest.mark.parametrize("how, msg", [
+    ("unknown_param", "bogus"), ("truncated", "not a readable HDF5"), ("empty", "empty file"),
+    ("not_hdf5", "not a readable HDF5"), ("wrong_format", "unknown format"), ("newer", "newer"),
+    ("missing_group", "timeseries"), ("missing_dataset", "fibers/theta"),
+])
+def test_io_bad_files(tmp_path, small_params, how, msg):
+    path = io.write_run(tmp_path / "a.h5", small_params, [random_tissue(small_params)], {})
+    _corrupt(path, how)
+    with pytest.raises(io.FileFormatError, match=msg):
+        io.read_run(path)
+
+
+def test_io_missing_file_and_unwritable(tmp_path, small_params):
+    with pytest.raises(io.FileFormatError, match="no such file"):
+        io.read_run(tmp_path / "nope.h5")
+    blocker = tmp_path / "afile"
+    blocker.write_text("x")
+    with pytest.raises(OSError, match="cannot create output folder|not a directory"):
+        io.check_writable(blocker / "sub" / "x.h5")
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    try:
+        import os
+        if os.access(ro, os.W_OK):  # root ignores permission bits
+            pytest.skip("running as a user who can write anywhere")
+        with pytest.raises(OSError, match="not writable"):
+            io.check_writable(ro / "x.h5")
+    finally:
+        ro.chmod(0o700)
+
+
+def test_io_atomic_on_failure(tmp_path, small_params):
+    class Boom(Exception):
+        pass
+
+    def snapshots():
+        yield random_tissue(small_params)
+        raise Boom
+
+    with pytest.raises(Boom):
+        io.write_run(tmp_path / "a.h5", small_params, snapshots(), {})
+    assert list(tmp_path.iterdir()) == []
