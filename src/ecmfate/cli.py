@@ -131,6 +131,22 @@ def _cmd_quantify(args):
     tmp.replace(args.output)
 
 
+def _cmd_warmup(args):
+    """Compile (and cache) every numba kernel by running each stage once on a tiny tissue."""
+    import time
+
+    from . import protocols, quantifiers
+
+    t0 = time.perf_counter()
+    params = _params(sets=args.set, domain_area=144.0, n_fibers=177, N_omega=144, n_cells_target=21,
+                     t_homeostasis=0.1, t_reconstruction=0.1, dt=0.05, snapshot_every=0.0)
+    hom = protocols.homeostasis(params, 0)
+    pre, injured = protocols.injure(hom.snapshots[-1], params)
+    rec = protocols.reconstruct(pre, injured, params, 0)
+    quantifiers.quantify_snapshots(rec.snapshots, params)
+    print(f"ecmfate warmup: numba kernels compiled and cached in {time.perf_counter() - t0:.1f} s")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
@@ -171,6 +187,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--nu-D", type=float, dest="nu_D", help="signal death frequency nu_D*")
     _add_common(p, seed=True)
     p.set_defaults(func=_cmd_reconstruct)
+
+    p = sub.add_parser("warmup", help="compile and cache every numba kernel (run once before parallel jobs)")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help=argparse.SUPPRESS)
+    p.set_defaults(func=_cmd_warmup)
 
     p = sub.add_parser("quantify", help="structural quantifiers of every snapshot, as CSV")
     p.add_argument("input", type=Path)

@@ -33,6 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
+from scipy.special import expit
 
 from .params import Params
 from .state import Tissue
@@ -46,8 +47,11 @@ __all__ = [
 
 # ------------------------------------------------------------------ scalar functions
 def psi(z):
-    """Smoothing function psi(z) = (1 + tanh z) / 2 (paper, "Fiber insemination")."""
-    return 0.5 * (1.0 + np.tanh(z))
+    """Smoothing function psi(z) = (1 + tanh z) / 2 (paper, "Fiber insemination").
+
+    Evaluated as the identical 1 / (1 + exp(-2 z)) (``scipy.special.expit``), which keeps full
+    relative precision in the lower tail where 1 + tanh z cancels."""
+    return expit(2.0 * np.asarray(z, float))
 
 
 def inverse_gradient_length(rho, grad_norm, rho0):

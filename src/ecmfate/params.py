@@ -167,6 +167,9 @@ class Params:
     A0: float = _p(0.2, "normalisation of A in Upsilon")
     N_C0: float = _p(10.0, "normalisation of N_C in Upsilon")
     N_E0: float = _p(0.2, "normalisation of N_E in Upsilon")
+    A_min_cluster_size: int = _d(1, "fibre clusters smaller than this are left out of A (1: all count)",
+                                 "the paper's A counts singletons with lambda+ = 1; model-notes sec. 10 asks "
+                                 "for an option to drop clusters of size < 2", symbol="")
 
     # ------------------------------------------------------------ validation
     def __post_init__(self):
@@ -202,7 +205,8 @@ class Params:
         if self.growth_noise not in ("per_cell", "per_step"):
             raise ParameterError(f"parameter 'growth_noise' must be 'per_cell' or 'per_step', got {self.growth_noise!r}")
         if self.sph_boundary_x not in ("periodic", "neumann"):
-            raise ParameterError(f"parameter 'sph_boundary_x' must be 'periodic' or 'neumann', got {self.sph_boundary_x!r}")
+            raise ParameterError("parameter 'sph_boundary_x' must be 'periodic' or 'neumann', "
+                                 f"got {self.sph_boundary_x!r}")
         if self.sph_max_substeps < 1:
             raise ParameterError("parameter 'sph_max_substeps' must be >= 1")
         if self.record_every < 1:
@@ -259,6 +263,36 @@ class Params:
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), sort_keys=True)
+
+    #: parameters that first matter after the injury (the homeostasis never reads them)
+    RECONSTRUCTION_ONLY = ("t_reconstruction", "nu_f", "P_f", "nu_R", "nu_D", "diamond_side", "diamond_half_angle",
+                           "h_sph", "rho_R_star", "d0_sph", "m_sph", "D_radius", "cfl")
+    #: parameters read only by the quantifiers
+    QUANTIFIER_ONLY = ("eps_a_factor", "tau_f", "E0", "A0", "N_C0", "N_E0", "A_min_cluster_size")
+
+    @classmethod
+    def stage_of(cls, name: str) -> str:
+        """The first pipeline stage that reads parameter ``name``: "homeostasis",
+        "reconstruction", "quantify" or "output" (used by the workflow so that an override
+        reruns only the stages that depend on it)."""
+        if name not in cls.names():
+            raise ParameterError(f"unknown parameter name {name!r}")
+        if name in cls.OUTPUT_ONLY:
+            return "output"
+        if name in cls.RECONSTRUCTION_ONLY:
+            return "reconstruction"
+        if name in cls.QUANTIFIER_ONLY:
+            return "quantify"
+        return "homeostasis"
+
+    #: parameters that only decide what is written, never the trajectory
+    OUTPUT_ONLY = ("record_every", "snapshot_every", "snapshot_times")
+
+    def physics_json(self) -> str:
+        """Canonical JSON of every parameter that can change a trajectory (random streams are
+        keyed on it, so changing only the output cadence keeps the trajectory)."""
+        d = {k: v for k, v in self.to_dict().items() if k not in self.OUTPUT_ONLY}
+        return json.dumps(d, sort_keys=True)
 
     @classmethod
     def names(cls) -> list[str]:

@@ -49,7 +49,7 @@ def initial_network(params: Params, seed: int) -> Tissue:
     """The paper's homeostasis start: ``n_fibers`` fibre elements with uniform centres and
     angles, each crossing pair linked with probability ``initial_link_fraction`` (0.4) at
     the intersection point; no cells, no signals."""
-    gen = rng_mod.stream(seed, "initial", params.to_json())
+    gen = rng_mod.stream(seed, "initial", params.physics_json())
     L = params.box_length
     m = params.n_fibers
     Y = gen.uniform(-0.5 * L, 0.5 * L, size=(m, 2))
@@ -200,7 +200,7 @@ def homeostasis(params: Params, seed: int, progress: bool = False) -> ProtocolRu
     population is capped at ``n_cells_target`` when ``homeostasis_cell_cap`` is on
     (documented in docs/model.md). The last snapshot has phase "homeostasis"."""
     initial = initial_network(params, seed)
-    gen = rng_mod.stream(seed, "homeostasis", params.to_json())
+    gen = rng_mod.stream(seed, "homeostasis", params.physics_json())
     from .mechanics import relax
 
     start, info0 = relax(initial, params)
@@ -237,7 +237,7 @@ def reconstruct(pre_injury: Tissue, injured: Tissue, params: Params, seed: int,
     if injured.phase != "injured":
         raise ValueError(f"the last snapshot must be the injured tissue (phase 'injured'), got {injured.phase!r}; "
                          "run 'ecmfate injure' first")
-    gen = rng_mod.stream(seed, "reconstruction", params.to_json())
+    gen = rng_mod.stream(seed, "reconstruction", params.physics_json())
     tissue = injured.copy()
     tissue, snaps, rows = _run_phase(tissue, params, gen, params.t_reconstruction, "reconstruction", True, None,
                                      "reconstruction", progress)

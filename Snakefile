@@ -1,0 +1,23 @@
+# ecmfate: rebuild every figure of Peurichard et al. (2019) from config/config.yaml.
+#   snakemake --cores 2                                  # the paper (profile profiles/default is used automatically)
+#   snakemake --cores 2 --configfile config/smoke.yaml   # the 5-minute smoke workflow
+# See README.md. Rules live in workflow/rules/, the model in src/ecmfate/.
+
+configfile: "config/config.yaml"
+
+
+include: "workflow/rules/common.smk"
+include: "workflow/rules/simulate.smk"
+include: "workflow/rules/analyse.smk"
+include: "workflow/rules/figures.smk"
+
+
+report: "workflow/report/workflow.rst"
+
+
+rule all:
+    input:
+        all_quantifiers(),
+        UPSILON_TABLE,
+        figure_targets(),
+    default_target: True

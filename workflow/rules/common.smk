@@ -1,0 +1,192 @@
+# Helpers shared by all rules: config validation, the grid, canonical wildcard values
+# and the path patterns of every output. No model logic here: rules call the ecmfate package.
+import itertools
+import json
+import shlex
+from pathlib import Path
+
+from snakemake.exceptions import WorkflowError
+from snakemake.utils import validate
+
+import ecmfate
+from ecmfate.params import ParameterError, Params
+
+validate(config, "../schemas/config.schema.yaml")
+
+
+def fmt(v):
+    """Canonical, round-trippable, file-name-safe text of one grid value (0.25, 2, 0.001)."""
+    if isinstance(v, bool):
+        raise WorkflowError(f"config: boolean {v!r} where a number is expected")
+    if isinstance(v, float) and v.is_integer():
+        v = int(v)
+    return f"{v:.12g}" if isinstance(v, float) else str(v)
+
+
+def _check_config(cfg):
+    """Cross-field checks the JSON schema cannot express; each message names the key."""
+    tissues = cfg["tissues"]
+    for t in cfg["grid"]["tissue"]:
+        if t not in tissues:
+            raise WorkflowError(f"config: grid.tissue names {t!r}, which 'tissues' does not define "
+                                f"(defined: {', '.join(sorted(tissues))})")
+    for key in ("nu_f", "P_f", "nu_D"):
+        texts = [fmt(v) for v in cfg["grid"][key]]
+        if len(set(texts)) != len(texts):
+            raise WorkflowError(f"config: grid.{key} has duplicate values {cfg['grid'][key]}")
+    try:
+        Params.from_dict(cfg.get("model", {}))
+    except ParameterError as exc:
+        raise WorkflowError(f"config: model: {exc}") from None
+    for name in ("chi_l", "nu_d", "nu_f", "P_f", "nu_D"):
+        if name in cfg.get("model", {}):
+            raise WorkflowError(f"config: model.{name} is set by 'tissues' or 'grid'; remove it from 'model'")
+    figs = cfg.get("figures", {})
+
+    def in_grid(where, tissue, nu_f=None, P_f=None, nu_D=None, seed=None):
+        g = cfg["grid"]
+        checks = [("tissue", tissue, g["tissue"]), ("nu_f", nu_f, g["nu_f"]), ("P_f", P_f, g["P_f"]),
+                  ("nu_D", nu_D, g["nu_D"]), ("seed", seed, cfg["seeds"])]
+        for key, val, allowed in checks:
+            if val is not None and fmt(val) not in {fmt(a) for a in allowed}:
+                raise WorkflowError(f"config: figures.{where}: {key} {val!r} is not in the grid "
+                                    f"({key}: {list(allowed)})")
+
+    for name, spec in figs.get("snapshots", {}).items():
+        for nu_f, P_f in spec["rows"]:
+            in_grid(f"snapshots.{name}", spec["tissue"], nu_f, P_f, spec["nu_D"], spec["seed"])
+    for name, spec in figs.get("upsilon", {}).items():
+        for t in spec["tissues"]:
+            in_grid(f"upsilon.{name}", t, nu_D=spec["nu_D"])
+    if "model" in figs:
+        in_grid("model", **figs["model"])
+    for name, spec in figs.get("videos", {}).items():
+        in_grid(f"videos.{name}", **spec)
+
+
+_check_config(config)
+
+# --------------------------------------------------------------------------- the grid
+TISSUES = config["tissues"]
+GRID = config["grid"]
+SEEDS = [str(s) for s in config["seeds"]]
+REGION = config.get("region", "wound")
+FIGURES = config.get("figures", {})
+MODEL_VERSION = ecmfate.MODEL_VERSION
+
+# model overrides split by the first stage that reads them, so that an override reruns only
+# the stages that depend on it (Params.stage_of)
+_OVR = {k: v for k, v in config.get("model", {}).items()}
+_STAGE = {k: Params.stage_of(k) for k in _OVR}
+
+
+def _sets(*stages):
+    items = [(k, v) for k, v in sorted(_OVR.items()) if _STAGE[k] in stages]
+    out = []
+    for k, v in items:
+        if isinstance(v, (list, tuple)):
+            v = ",".join(fmt(x) for x in v)
+        elif not isinstance(v, str):
+            v = fmt(v) if not isinstance(v, bool) else str(v).lower()
+        out.append(f"--set {shlex.quote(f'{k}={v}')}")
+    return " ".join(out)
+
+
+SETS_HOMEOSTASIS = _sets("homeostasis", "output")
+SETS_RECONSTRUCTION = _sets("reconstruction", "output")
+SETS_QUANTIFY = _sets("quantify")
+
+RUNS = [
+    dict(tissue=t, nu_f=fmt(a), P_f=fmt(b), nu_D=fmt(c), seed=s)
+    for t, a, b, c, s in itertools.product(GRID["tissue"], GRID["nu_f"], GRID["P_f"], GRID["nu_D"], SEEDS)
+]
+
+# ------------------------------------------------------------------------------ paths
+NUMBA_CACHE = ".numba_cache"
+WARM = "results/.numba_warm.done"
+HOMEOSTASIS = "results/homeostasis/{tissue}/seed~{seed}.h5"
+INJURED = "results/injured/{tissue}/seed~{seed}.h5"
+POINT = "{tissue}/nuf~{nu_f}_Pf~{P_f}_nuD~{nu_D}/seed~{seed}"
+RECONSTRUCTION = f"results/reconstruction/{POINT}.h5"
+QUANTIFIERS = f"results/quantifiers/{POINT}.csv"
+UPSILON_TABLE = "results/tables/upsilon.csv"
+VIDEO_RUN = "results/videos/runs/{video}.h5"
+
+
+def numba_env(threads="{threads}"):
+    """Shell prefix: numba threads from the rule's threads, a project-local JIT cache."""
+    return f"NUMBA_NUM_THREADS={threads} NUMBA_CACHE_DIR={NUMBA_CACHE} MPLBACKEND=Agg"
+
+
+def point_path(pattern, **point):
+    return pattern.format(**{k: (fmt(v) if k != "tissue" else v) for k, v in point.items()})
+
+
+def all_reconstructions():
+    return [RECONSTRUCTION.format(**r) for r in RUNS]
+
+
+def all_quantifiers():
+    return [QUANTIFIERS.format(**r) for r in RUNS]
+
+
+def tissue_param(wildcards, name):
+    return fmt(TISSUES[wildcards.tissue][name])
+
+
+def upsilon_runs(tissues, nu_D):
+    """Quantifier CSVs of every (tissue in tissues, nu_f, P_f, seed) at this nu_D."""
+    return [QUANTIFIERS.format(**r) for r in RUNS if r["tissue"] in tissues and r["nu_D"] == fmt(nu_D)]
+
+
+def manifest(runs):
+    """Run descriptions (grid values and the tissue's chi_l, nu_d) matching RUNS entries."""
+    out = []
+    for r in runs:
+        t = TISSUES[r["tissue"]]
+        out.append(dict(r, chi_l=t["chi_l"], nu_d=t["nu_d"], path=QUANTIFIERS.format(**r)))
+    return out
+
+
+def plot_module(name):
+    """Source file of a plotting module: a figure rule lists it as input, so editing it reruns
+    only the figures drawn by it."""
+    return str(Path(workflow.basedir) / "src" / "ecmfate" / "plotting" / f"{name}.py")
+
+
+# ----------------------------------------------------------------------------- figures
+SNAPSHOT_FIGS = sorted(FIGURES.get("snapshots", {}))
+UPSILON_FIGS = sorted(FIGURES.get("upsilon", {}))
+APPENDIX_FIGS = ["figA1_potential", "figA2_pic", "figA3_psi"]
+VIDEOS = sorted(FIGURES.get("videos", {}))
+FIG = "results/figures/{name}"
+
+
+def _alt(names):
+    return "|".join(names) if names else "^$"
+
+
+def figure_targets():
+    names = SNAPSHOT_FIGS + UPSILON_FIGS + APPENDIX_FIGS + ["phase_upsilon"]
+    if "model" in FIGURES:
+        names.append("fig1_model")
+    out = [f"results/figures/{n}.{ext}" for n in names for ext in ("pdf", "png")]
+    out += ["results/tables/table1_parameters.csv", "results/tables/table1_parameters.md"]
+    out += [f"results/videos/{v}.mp4" for v in VIDEOS]
+    return out
+
+
+def snapshot_inputs(wildcards):
+    spec = FIGURES["snapshots"][wildcards.snapfig]
+    return [point_path(RECONSTRUCTION, tissue=spec["tissue"], nu_f=a, P_f=b, nu_D=spec["nu_D"], seed=spec["seed"])
+            for a, b in spec["rows"]]
+
+
+def upsilon_inputs(wildcards):
+    spec = FIGURES["upsilon"][wildcards.upsfig]
+    return upsilon_runs(spec["tissues"], spec["nu_D"])
+
+
+def upsilon_manifest(wildcards):
+    spec = FIGURES["upsilon"][wildcards.upsfig]
+    return manifest([r for r in RUNS if r["tissue"] in spec["tissues"] and r["nu_D"] == fmt(spec["nu_D"])])

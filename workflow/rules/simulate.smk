@@ -1,0 +1,126 @@
+# Simulations: numba warm-up, homeostasis per (tissue, seed), injury, reconstruction per grid point.
+# Every rule is a thin call of the `ecmfate` command line; logs show the progress lines.
+
+wildcard_constraints:
+    tissue="[A-Za-z][A-Za-z0-9_-]*",
+    seed="[0-9]+",
+    nu_f="[0-9.e+-]+",
+    P_f="[0-9.e+-]+",
+    nu_D="[0-9.e+-]+",
+    video="[A-Za-z0-9_-]+",
+
+
+rule warm_numba_cache:
+    """Compile every numba kernel once into the project-local cache before the fan-out, so
+    parallel jobs only read the cache (concurrent cache writes can race)."""
+    output:
+        touch(WARM),
+    log:
+        "logs/warm_numba_cache.log",
+    params:
+        model_version=MODEL_VERSION,
+    threads: 1
+    conda:
+        "../../environment.yml"
+    shell:
+        numba_env() + " ecmfate warmup > {log} 2>&1"
+
+
+rule homeostasis:
+    """Initial random network -> tissue at equilibrium (about 190 cells)."""
+    input:
+        WARM,
+    output:
+        HOMEOSTASIS,
+    log:
+        "logs/homeostasis/{tissue}/seed~{seed}.log",
+    benchmark:
+        "benchmarks/homeostasis/{tissue}/seed~{seed}.tsv"
+    params:
+        chi_l=lambda wc: tissue_param(wc, "chi_l"),
+        nu_d=lambda wc: tissue_param(wc, "nu_d"),
+        sets=SETS_HOMEOSTASIS,
+        model_version=MODEL_VERSION,
+    threads: 1
+    resources:
+        mem_mb=1000,
+        runtime=30,
+    conda:
+        "../../environment.yml"
+    shell:
+        numba_env() + " ecmfate homeostasis --chi-l {params.chi_l} --nu-d {params.nu_d} --seed {wildcards.seed} "
+        "{params.sets} -o {output} > {log} 2>&1"
+
+
+rule injure:
+    """Remove the central band |x| <= x_max/2 (half the domain) with its links."""
+    input:
+        HOMEOSTASIS,
+    output:
+        INJURED,
+    log:
+        "logs/injure/{tissue}/seed~{seed}.log",
+    params:
+        model_version=MODEL_VERSION,
+    threads: 1
+    resources:
+        mem_mb=500,
+        runtime=5,
+    conda:
+        "../../environment.yml"
+    shell:
+        numba_env() + " ecmfate injure {input} -o {output} > {log} 2>&1"
+
+
+rule reconstruct:
+    """The repair phase for one grid point (tissue, nu_f*, P_f, nu_D*) and seed."""
+    input:
+        INJURED,
+    output:
+        RECONSTRUCTION,
+    log:
+        f"logs/reconstruction/{POINT}.log",
+    benchmark:
+        f"benchmarks/reconstruction/{POINT}.tsv"
+    params:
+        sets=SETS_RECONSTRUCTION,
+        model_version=MODEL_VERSION,
+    threads: 1
+    resources:
+        mem_mb=1000,
+        runtime=60,
+    conda:
+        "../../environment.yml"
+    shell:
+        numba_env() + " ecmfate reconstruct {input} --nu-f {wildcards.nu_f} --P-f {wildcards.P_f} "
+        "--nu-D {wildcards.nu_D} --seed {wildcards.seed} {params.sets} -o {output} > {log} 2>&1"
+
+
+rule reconstruct_video:
+    """The same trajectory as a grid run (same parameters and seed give the same random
+    stream), with a snapshot every `figures.video_snapshot_every` t_ref for the video frames."""
+    input:
+        lambda wc: point_path(INJURED, tissue=FIGURES["videos"][wc.video]["tissue"],
+                              seed=FIGURES["videos"][wc.video]["seed"]),
+    output:
+        VIDEO_RUN,
+    log:
+        "logs/videos/runs/{video}.log",
+    params:
+        nu_f=lambda wc: fmt(FIGURES["videos"][wc.video]["nu_f"]),
+        P_f=lambda wc: fmt(FIGURES["videos"][wc.video]["P_f"]),
+        nu_D=lambda wc: fmt(FIGURES["videos"][wc.video]["nu_D"]),
+        seed=lambda wc: FIGURES["videos"][wc.video]["seed"],
+        every=fmt(FIGURES.get("video_snapshot_every", 1.0)),
+        sets=SETS_RECONSTRUCTION,
+        model_version=MODEL_VERSION,
+    threads: 1
+    resources:
+        mem_mb=2000,
+        runtime=60,
+    conda:
+        "../../environment.yml"
+    shell:
+        numba_env() + " ecmfate reconstruct {input} --nu-f {params.nu_f} --P-f {params.P_f} "
+        "--nu-D {params.nu_D} --seed {params.seed} {params.sets} --set snapshot_every={params.every} "
+        "-o {output} > {log} 2>&1"
