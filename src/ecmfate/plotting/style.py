@@ -1,0 +1,117 @@
+"""The shared figure style and colour scheme, and atomic saving.
+
+Colours of the tissue panels follow the paper's figures and video captions: "cells are
+represented as 2D spheres (red), the fibers before injury in dark blue and new fibers in cyan,
+fiber links are represented as green dots and injury signalling particles as magenta dots ...
+the injury zone is marked by white dashed lines", on a dark background.
+
+Curves of Figs. 5-8 are coloured by nu_f*: 0.25 blue, 1 red, 2 green (paper captions); any other
+nu_f* value takes the next colour of :data:`EXTRA_COLOURS`.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import matplotlib as mpl
+
+from ..tables import atomic_output
+
+__all__ = ["COLOURS", "NU_F_COLOURS", "EXTRA_COLOURS", "use_style", "save", "nu_f_colours", "fmt_number",
+           "style_tissue_axes"]
+
+#: Colours of the tissue panels (paper Figs. 3-4 and videos S1-S4).
+COLOURS = {
+    "cell": "#e4262c",        # adipocytes: red
+    "cell_edge": "#ff8a80",
+    "old_fibre": "#2f4fe0",   # fibres present before the injury: dark blue (light enough to read on black)
+    "new_fibre": "#00e5ff",   # fibres inseminated after the injury: cyan
+    "link": "#39e639",        # cross-links: green dots
+    "signal": "#ff2bff",      # injury-signalling particles: magenta dots
+    "wound": "#ffffff",       # wound limits x = +-x_max/2: white dashed
+    "background": "#06060c",  # dark background of the tissue panels
+    "text_on_dark": "#f0f0f0",
+}
+
+#: Curve colours of Figs. 5-8 by nu_f* (paper captions).
+NU_F_COLOURS = {0.25: "tab:blue", 1.0: "tab:red", 2.0: "tab:green"}
+#: Colours for nu_f* values the paper does not plot, in order of increasing nu_f*.
+EXTRA_COLOURS = ("tab:purple", "tab:orange", "tab:brown", "tab:pink", "tab:olive", "tab:cyan", "tab:gray")
+
+
+def use_style() -> None:
+    """Apply the project's seaborn-based style (white "ticks" theme, paper context, embedded
+    TrueType fonts in PDFs, 200 dpi PNGs). Idempotent; every figure function calls it."""
+    import seaborn as sns
+
+    sns.set_theme(context="paper", style="ticks", font_scale=1.15)
+    mpl.rcParams.update({
+        "figure.dpi": 100,
+        "savefig.dpi": 200,
+        "savefig.bbox": "tight",
+        "savefig.pad_inches": 0.05,
+        "pdf.fonttype": 42,
+        "ps.fonttype": 42,
+        "mathtext.fontset": "dejavusans",
+        "axes.titlesize": "medium",
+        "legend.frameon": False,
+        "image.cmap": "viridis",
+    })
+
+
+def nu_f_colours(values: Iterable[float]) -> dict[float, str]:
+    """{nu_f*: colour}: the paper's blue/red/green for 0.25/1/2, :data:`EXTRA_COLOURS` (cycled)
+    for the others in increasing order."""
+    out = {}
+    extra = 0
+    for v in sorted({float(x) for x in values}):
+        match = [c for k, c in NU_F_COLOURS.items() if math.isclose(k, v, rel_tol=1e-9, abs_tol=1e-12)]
+        if match:
+            out[v] = match[0]
+        else:
+            out[v] = EXTRA_COLOURS[extra % len(EXTRA_COLOURS)]
+            extra += 1
+    return out
+
+
+def fmt_number(v: float) -> str:
+    """Mathtext of a parameter value: powers of ten <= 1e-2 as 10^{-k}, others as %g."""
+    v = float(v)
+    if v > 0:
+        k = math.log10(v)
+        if k <= -2 and math.isclose(k, round(k), abs_tol=1e-9):
+            return rf"10^{{{int(round(k))}}}"
+    return f"{v:g}"
+
+
+def style_tissue_axes(ax, xlim: Sequence[float], ylim: Sequence[float]) -> None:
+    """Dark background, equal aspect, no ticks, fixed limits (the tissue panels)."""
+    ax.set_facecolor(COLOURS["background"])
+    ax.set_xlim(*xlim)
+    ax.set_ylim(*ylim)
+    ax.set_aspect("equal", adjustable="box")
+    ax.set_xticks([])
+    ax.set_yticks([])
+    for s in ax.spines.values():
+        s.set_color("#444444")
+
+
+def save(fig, stem, formats: Sequence[str] = ("pdf", "png"), dpi: float | None = None) -> list[Path]:
+    """Write ``stem.pdf`` and ``stem.png`` (or ``formats``) atomically: each file is drawn to a
+    temporary name in the target folder and renamed into place, so an interrupted job never
+    leaves a file that looks finished. Metadata dates are left out (same figure, same PDF bytes
+    as far as matplotlib allows). Returns the written paths. A ``stem`` ending in one of the
+    formats' suffixes is stripped of it."""
+    stem = Path(stem)
+    if stem.suffix.lstrip(".").lower() in {f.lower() for f in formats}:
+        stem = stem.with_suffix("")
+    written = []
+    for ext in formats:
+        target = stem.parent / f"{stem.name}.{ext}"
+        meta = {"CreationDate": None} if ext == "pdf" else ({"Software": None} if ext == "png" else None)
+        with atomic_output(target, suffix=f".tmp.{ext}") as tmp:
+            fig.savefig(tmp, format=ext, dpi=dpi, metadata=meta)
+        written.append(target)
+    return written
