@@ -163,11 +163,15 @@ def test_cfl_substep_moves_at_most_C_h():
     d = Zt - Z
     d -= L * np.round(d / L)
     assert np.hypot(*d.T).max() <= n * p.cfl * p.h_sph * (1 + 1e-12)
+    # the sub-step cap stops the transport with a warning
+    with pytest.warns(RuntimeWarning, match="sph_max_substeps"):
+        Zc, nc = transport_signals(Z, Y, th, p.replace(sph_max_substeps=2), 1.0)
+    assert nc == 2
 
 
 def test_no_fibres_no_motion():
     rng = np.random.default_rng(5)
-    Z = _cluster(rng, 200, (1.0, -1.0), 0.3)
+    Z = np.concatenate([_cluster(rng, 200, (1.0, -1.0), 0.3), rng.uniform(-L / 2, L / 2, (100, 2))])
     Zt, n = transport_signals(Z, np.zeros((0, 2)), np.zeros(0), P, 0.05)
     np.testing.assert_array_equal(Zt, Z)
     assert n == 1

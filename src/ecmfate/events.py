@@ -79,7 +79,8 @@ def update_links(tissue: Tissue, params: Params, rng: np.random.Generator):
     tissue.remove_links(broken)
     if n_f < 2:
         return tissue, n_broken, 0
-    cand, s, t = crossing_pairs(tissue.Y, tissue.theta, params.L_f, tissue.box_length)
+    cand, s, t = crossing_pairs(wrap_positions(tissue.Y, tissue.box_length), tissue.theta, params.L_f,
+                                tissue.box_length)
     linked_keys = _pair_keys(tissue.pairs, n_f) if params.relink_same_step else old_keys
     free = ~np.isin(_pair_keys(cand, n_f), linked_keys)
     cand, s, t = cand[free], s[free], t[free]
@@ -128,7 +129,7 @@ def inseminate_cells(tissue: Tissue, fields: Fields, params: Params, rng: np.ran
     if params.reject_inside_cells and len(X):
         ok = np.ones(len(X), bool)
         if tissue.n_cells:
-            pr = cross_pairs_within(X, tissue.X, L, params.R_max + params.R_new)
+            pr = cross_pairs_within(X, wrap_positions(tissue.X, L), L, float(tissue.R.max()) + params.R_new)
             if len(pr):
                 d = minimal_image(tissue.X[pr[:, 1]] - X[pr[:, 0]], L)
                 inside = np.hypot(d[:, 0], d[:, 1]) < tissue.R[pr[:, 1]] + params.R_new
@@ -218,7 +219,8 @@ def inseminate_fibers(tissue: Tissue, fields: Fields, params: Params, rng: np.ra
     start = int(new[0])
     tissue.add_links(pd + start, elld)
     # crossings of the new fibres with every fibre
-    cand = cross_pairs_within(tissue.Y[new], tissue.Y, L, params.L_f)
+    Yw = wrap_positions(tissue.Y, L)  # the cell lists want positions in [-L/2, L/2)
+    cand = cross_pairs_within(Yw[new], Yw, L, params.L_f)
     k = cand[:, 0] + start
     m = cand[:, 1]
     other_new = m >= start

@@ -152,6 +152,7 @@ def _ghosts(Z, L, h):
 def sph_density(Z, L: float, h: float, m: float = 1.0, periodic_x: bool = True):
     """SPH density rho_j = sum_k m W(Z_j - Z_k, h) (k = j included) and gradient
     grad rho_R(Z_j) = sum_k m grad W(Z_j - Z_k, h), with cell lists (numba).
+    Positions must lie in [-L/2, L/2)^2 (see :func:`apply_boundary`).
 
     ``periodic_x=False``: no wrapping in x, plus mirror ghosts at x = +-L/2 (Neumann)."""
     Z = np.ascontiguousarray(Z, np.float64).reshape(-1, 2)
@@ -193,7 +194,8 @@ def diffusion_tensors(Z, Y, theta, L: float, radius: float, d0: float) -> np.nda
     D = np.zeros((len(Z), 2, 2))
     if len(Z) == 0 or len(Y) == 0:
         return D
-    pairs = cross_pairs_within(Z, Y, L, radius)
+    pairs = cross_pairs_within(wrap_positions(Z, L), wrap_positions(np.asarray(Y, float).reshape(-1, 2), L), L,
+                               radius)
     _diffusion(np.ascontiguousarray(theta, np.float64), pairs, float(d0), D)
     return D
 
@@ -254,7 +256,12 @@ def apply_boundary(Z, L: float, boundary_x: str = "periodic") -> np.ndarray:
         x = np.where(x > half, L - x, x)
         x = np.where(x < -half, -L - x, x)
         Z[:, 0] = np.minimum(x, np.nextafter(half, -np.inf))
-    return wrap_positions(Z, L)
+    # wrap only what is outside, so that positions inside are kept bit for bit
+    out = (Z < -0.5 * L) | (Z >= 0.5 * L)
+    if out.any():
+        rows = out.any(1)
+        Z[rows] = wrap_positions(Z[rows], L)
+    return Z
 
 
 def sph_substep(Z, Y, theta, params: Params, dt_max: float, box_length: float | None = None):
@@ -279,9 +286,11 @@ def transport_signals(Z, Y, theta, params: Params, duration: float, box_length: 
     Fibres (Y, theta) are frozen during the transport. Returns (Z_new, n_substeps); with no
     particle the result is (Z, 0), with zero velocities one full-length sub-step is taken.
     At most ``params.sph_max_substeps`` sub-steps (then a RuntimeWarning, rest dropped)."""
+    L = params.box_length if box_length is None else float(box_length)
     Z = np.ascontiguousarray(Z, np.float64).reshape(-1, 2).copy()
     if len(Z) == 0 or duration <= 0:
         return Z, 0
+    Z = apply_boundary(Z, L, params.sph_boundary_x)
     remaining = float(duration)
     n = 0
     while remaining > 0.0:
