@@ -20,6 +20,7 @@ venv: $(BIN)/ecmfate
 
 figures: venv
 	$(BIN)/snakemake --cores $(CORES)
+	$(BIN)/snakemake --cores $(CORES) --report results/report.html
 
 test: venv
 	$(BIN)/python -m pytest -q

@@ -1,70 +1,23 @@
 # Helpers shared by all rules: config validation, the grid, canonical wildcard values
 # and the path patterns of every output. No model logic here: rules call the ecmfate package.
 import itertools
-import json
 import shlex
+import sys
 from pathlib import Path
 
-from snakemake.exceptions import WorkflowError
 from snakemake.utils import validate
 
 import ecmfate
-from ecmfate.params import ParameterError, Params
+from ecmfate.config import ConfigError, check_config, fmt
+from ecmfate.params import Params
 
-validate(config, "../schemas/config.schema.yaml")
-
-
-def fmt(v):
-    """Canonical, round-trippable, file-name-safe text of one grid value (0.25, 2, 0.001)."""
-    if isinstance(v, bool):
-        raise WorkflowError(f"config: boolean {v!r} where a number is expected")
-    if isinstance(v, float) and v.is_integer():
-        v = int(v)
-    return f"{v:.12g}" if isinstance(v, float) else str(v)
-
-
-def _check_config(cfg):
-    """Cross-field checks the JSON schema cannot express; each message names the key."""
-    tissues = cfg["tissues"]
-    for t in cfg["grid"]["tissue"]:
-        if t not in tissues:
-            raise WorkflowError(f"config: grid.tissue names {t!r}, which 'tissues' does not define "
-                                f"(defined: {', '.join(sorted(tissues))})")
-    for key in ("nu_f", "P_f", "nu_D"):
-        texts = [fmt(v) for v in cfg["grid"][key]]
-        if len(set(texts)) != len(texts):
-            raise WorkflowError(f"config: grid.{key} has duplicate values {cfg['grid'][key]}")
-    try:
-        Params.from_dict(cfg.get("model", {}))
-    except ParameterError as exc:
-        raise WorkflowError(f"config: model: {exc}") from None
-    for name in ("chi_l", "nu_d", "nu_f", "P_f", "nu_D"):
-        if name in cfg.get("model", {}):
-            raise WorkflowError(f"config: model.{name} is set by 'tissues' or 'grid'; remove it from 'model'")
-    figs = cfg.get("figures", {})
-
-    def in_grid(where, tissue, nu_f=None, P_f=None, nu_D=None, seed=None):
-        g = cfg["grid"]
-        checks = [("tissue", tissue, g["tissue"]), ("nu_f", nu_f, g["nu_f"]), ("P_f", P_f, g["P_f"]),
-                  ("nu_D", nu_D, g["nu_D"]), ("seed", seed, cfg["seeds"])]
-        for key, val, allowed in checks:
-            if val is not None and fmt(val) not in {fmt(a) for a in allowed}:
-                raise WorkflowError(f"config: figures.{where}: {key} {val!r} is not in the grid "
-                                    f"({key}: {list(allowed)})")
-
-    for name, spec in figs.get("snapshots", {}).items():
-        for nu_f, P_f in spec["rows"]:
-            in_grid(f"snapshots.{name}", spec["tissue"], nu_f, P_f, spec["nu_D"], spec["seed"])
-    for name, spec in figs.get("upsilon", {}).items():
-        for t in spec["tissues"]:
-            in_grid(f"upsilon.{name}", t, nu_D=spec["nu_D"])
-    if "model" in figs:
-        in_grid("model", **figs["model"])
-    for name, spec in figs.get("videos", {}).items():
-        in_grid(f"videos.{name}", **spec)
-
-
-_check_config(config)
+try:
+    check_config(config, Path(workflow.basedir) / "workflow" / "schemas" / "config.schema.yaml")
+except ConfigError as _exc:
+    # one line naming the key, no traceback; nothing has been scheduled yet
+    print(f"ecmfate: invalid config: {_exc}", file=sys.stderr)
+    sys.exit(1)
+validate(config, "../schemas/config.schema.yaml")  # also fills the schema's defaults
 
 # --------------------------------------------------------------------------- the grid
 TISSUES = config["tissues"]
