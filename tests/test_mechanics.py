@@ -1,0 +1,560 @@
+"""Mechanics: energy and gradient (numba vs NumPy reference, hand values, finite differences),
+the cell-fibre strength law, the constraint projections and the constrained minimiser."""
+
+import math
+
+import numpy as np
+import pytest
+from conftest import random_tissue
+
+from ecmfate import mechanics as M
+from ecmfate.params import Params
+from ecmfate.state import Tissue, minimal_image, wrap_positions
+
+L_F = 1.2
+
+
+@pytest.fixture(scope="module")
+def params():
+    """Side 12, paper densities (177 fibres)."""
+    return Params(domain_area=144.0, n_fibers=177, N_omega=169)
+
+
+def _tissue(params, seed=0, n_cells=10):
+    return random_tissue(params, seed=seed, n_cells=n_cells)
+
+
+def _one_fibre_tissue(L, X, R, Y, theta, W_cell=12.0):
+    return Tissue(box_length=L, X=np.reshape(X, (-1, 2)), R=np.atleast_1d(R), eta=np.zeros(np.size(R)),
+                  Y=np.reshape(Y, (-1, 2)), theta=np.atleast_1d(theta),
+                  W_cell=np.full(np.size(theta), W_cell))
+
+
+def _max_move(a: Tissue, b: Tissue) -> float:
+    L = a.box_length
+    return max(np.abs(minimal_image(a.X - b.X, L)).max(initial=0.0),
+               np.abs(minimal_image(a.Y - b.Y, L)).max(initial=0.0),
+               np.abs(a.theta - b.theta).max(initial=0.0))
+
+
+# ---------------------------------------------------------------------------- energy: hand values
+def test_cell_fibre_hand_values(params):
+    L = params.box_length
+    R, W = 0.5, 12.0
+    g = 2 * math.sqrt(L_F**2 / 4 + (params.d0 + R) ** 2)
+    # cell on the fibre centre: d = L_f
+    t = _one_fibre_tissue(L, [0.0, 0.0], R, [0.0, 0.0], 0.3, W)
+    assert M.energy(t, params) == pytest.approx(W / g * (g - L_F), rel=1e-14)
+    # on the fibre axis at distance a > L_f/2, across the periodic boundary: d = 2a
+    a = 0.9
+    Y = np.array([L / 2 - 0.2, 1.0])
+    X = wrap_positions((Y + a * np.array([1.0, 0.0]))[None], L)[0]
+    assert X[0] < 0  # the pair straddles the boundary
+    t = _one_fibre_tissue(L, X, R, Y, 0.0, W)
+    assert M.energy(t, params) == pytest.approx(W / g * (g - 2 * a), rel=1e-13)
+    Wr, *_ = M.energy_and_gradient_reference(t, params)
+    assert Wr == pytest.approx(W / g * (g - 2 * a), rel=1e-13)
+    # outside the support: nothing
+    t = _one_fibre_tissue(L, [0.0, params.d0 + R + 0.01], R, [0.0, 0.0], 0.0, W)
+    assert M.energy(t, params) == 0.0
+    # just inside on the minor axis (orthogonal reach d0 + R_i)
+    t = _one_fibre_tissue(L, [0.0, params.d0 + R - 0.01], R, [0.0, 0.0], 0.0, W)
+    assert M.energy(t, params) > 0.0
+
+
+def test_fibre_fibre_and_alignment_hand_values(params):
+    L = params.box_length
+    h = 0.5  # two parallel fibres side by side
+    Y = np.array([[0.0, L / 2 - 0.2], [0.0, L / 2 - 0.2 + h]])
+    Y = wrap_positions(Y, L)
+    t = Tissue(box_length=L, Y=Y, theta=np.array([0.0, 0.0]), W_cell=np.full(2, 10.0))
+    g = 2.0  # g(2 d0) with d0 = 0.4, L_f = 1.2
+    one = params.W_ff / g * (g - 2 * math.sqrt(0.36 + h * h))
+    assert M.energy(t, params) == pytest.approx(2 * one, rel=1e-13)
+    assert M.energy(t, params.replace(pair_count="ordered")) == pytest.approx(4 * one, rel=1e-13)
+    # a crossing linked pair at angle phi: alignment c1 sin^2 phi (twice when 'ordered')
+    phi = 0.7
+    t = Tissue(box_length=L, Y=np.zeros((2, 2)) + [[0, 0], [0, 0]], theta=np.array([0.0, phi]),
+               W_cell=np.full(2, 10.0))
+    t.add_links([[0, 1]], [[0.0, 0.0]])
+    terms = M.energy_terms(t, params)
+    assert terms["alignment"] == pytest.approx(params.c1 * math.sin(phi) ** 2, rel=1e-14)
+    assert terms["fibre_fibre"] > 0
+    # linked pairs excluded from repulsion
+    t_ex = M.energy_terms(t, params.replace(repel_linked=False))
+    assert t_ex["fibre_fibre"] == 0.0
+    assert t_ex["alignment"] == terms["alignment"]
+    o = M.energy_terms(t, params.replace(pair_count="ordered"))
+    assert o["alignment"] == pytest.approx(2 * terms["alignment"], rel=1e-14)
+    assert o["fibre_fibre"] == pytest.approx(2 * terms["fibre_fibre"], rel=1e-14)
+
+
+def test_elementary_potential_isolines():
+    """d is the sum of the distances to the tips: W is constant on ellipses with foci at the tips,
+    W = W~/g (g - 2A) on the ellipse of semi-major axis A, and 0 beyond the support (2A > g)."""
+    g = 2 * math.sqrt(0.36 + 0.8**2)  # = 2: fibre-fibre support, reach 2 d0 = 0.8
+    ang = np.linspace(0, 2 * np.pi, 7)
+    for A in (0.65, 0.9, 1.05):
+        B = math.sqrt(A * A - 0.36)
+        P = np.stack([A * np.cos(ang), B * np.sin(ang)], 1)
+        W = M.elementary_potential(P, np.zeros(2), 0.0, 0.8, 5.0, L_F)
+        np.testing.assert_allclose(W, max(0.0, 5.0 / g * (g - 2 * A)), rtol=1e-12, atol=1e-15)
+    # rotating the fibre rotates the isolines
+    W = M.elementary_potential([0.0, 0.9], np.zeros(2), np.pi / 2, 0.8, 5.0, L_F)
+    assert W == pytest.approx(5.0 / g * (g - 1.8), rel=1e-12)
+
+
+# ----------------------------------------------------------------- energy: numba vs NumPy reference
+@pytest.mark.parametrize("variant", [{}, {"pair_count": "ordered"}, {"repel_linked": False}])
+@pytest.mark.parametrize("smoothing", [0.0, 0.02])
+def test_energy_and_gradient_match_reference(params, variant, smoothing):
+    p = params.replace(**variant)
+    for seed in (0, 1):
+        t = _tissue(p, seed=seed)
+        half = p.box_length / 2
+        t.add_cells([[-half + 0.05, 0.3], [0.2, half - 0.1]], [0.3, 0.6], [0.0, 0.0])  # on the boundary
+        assert t.n_links > 5
+        nl = M.build_neighbour_lists(t, p)
+        # the state has interacting pairs across the periodic boundary
+        for P, Q, pairs in ((t.X, t.Y, nl.cell_fibre), (t.Y, t.Y, nl.fibre_fibre)):
+            assert np.any(np.abs(P[pairs[:, 0]] - Q[pairs[:, 1]]) > half)
+        W, gX, gY, gth = M.energy_and_gradient(t, p, nl, smoothing=smoothing)
+        Wr, rX, rY, rth = M.energy_and_gradient_reference(t, p, smoothing=smoothing)
+        assert W > 0
+        assert W == pytest.approx(Wr, rel=1e-10)
+        assert M.energy(t, p, nl, smoothing=smoothing) == pytest.approx(W, rel=1e-14)
+        scale = max(np.abs(rX).max(), np.abs(rY).max(), np.abs(rth).max())
+        for a, b in ((gX, rX), (gY, rY), (gth, rth)):
+            np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-10 * scale)
+
+
+def test_reference_differs_between_variants(params):
+    """The switches must change the energy (guards against a variant being silently ignored)."""
+    t = _tissue(params, seed=2)
+    base = M.energy(t, params)
+    assert M.energy(t, params.replace(pair_count="ordered")) > base
+    assert M.energy(t, params.replace(repel_linked=False)) < base
+
+
+def _kink_distance(t, params):
+    """Smallest |g - d| over all elementary terms and smallest distance of a point to a fibre tip."""
+    L = t.box_length
+    e = 0.5 * L_F * np.stack([np.cos(t.theta), np.sin(t.theta)], 1)
+    worst, tip = np.inf, np.inf
+    for P, g in [(t.X[i], 2 * math.sqrt(0.36 + (params.d0 + t.R[i]) ** 2)) for i in range(t.n_cells)] + \
+            [(t.Y[k], 2.0) for k in range(t.n_fibers)]:
+        r = minimal_image(P - t.Y, L)
+        dp = np.hypot(*(r + e).T)
+        dm = np.hypot(*(r - e).T)
+        near = (dp > 1e-12) & (dm > 1e-12)  # skip the fibre itself
+        worst = min(worst, np.abs(g - dp - dm)[near].min())
+        tip = min(tip, np.minimum(dp, dm)[near].min())
+    return worst, tip
+
+
+@pytest.mark.parametrize("smoothing", [0.0, 0.02])
+def test_gradient_finite_differences(params, smoothing):
+    t = _tissue(params, seed=4, n_cells=8)
+    kink, tip = _kink_distance(t, params)
+    assert kink > 1e-6 and tip > 1e-3  # central differences with h = 1e-7 stay on one side of every kink
+    W, gX, gY, gth = M.energy_and_gradient(t, params, smoothing=smoothing)
+    h = 1e-7
+    rng = np.random.default_rng(0)
+
+    def fd(arr_name, idx):
+        tp, tm = t.copy(), t.copy()
+        getattr(tp, arr_name)[idx] += h
+        getattr(tm, arr_name)[idx] -= h
+        return (M.energy(tp, params, smoothing=smoothing) - M.energy(tm, params, smoothing=smoothing)) / (2 * h)
+
+    checked = 0
+    for i in range(t.n_cells):
+        for c in range(2):
+            assert fd("X", (i, c)) == pytest.approx(gX[i, c], abs=2e-5 * (1 + abs(gX[i, c])))
+            checked += 1
+    for k in rng.choice(t.n_fibers, 40, replace=False):
+        for c in range(2):
+            assert fd("Y", (k, c)) == pytest.approx(gY[k, c], abs=2e-5 * (1 + abs(gY[k, c])))
+        assert fd("theta", k) == pytest.approx(gth[k], abs=2e-5 * (1 + abs(gth[k])))
+        checked += 3
+    assert np.abs(gY).max() > 1.0 and checked > 100
+
+
+def test_smoothed_energy_bounds(params):
+    """0 <= W_delta - W <= (#terms in a shell) * max(s) * delta / 4."""
+    t = _tissue(params, seed=5)
+    terms = M.energy_terms(t, params)
+    W, Wd = terms["total"], terms["smoothed"]
+    delta = params.solver_kink_smoothing
+    assert 0.0 <= Wd - W <= terms["terms_in_support"] * params.W1 / 1.5 * delta / 4 + 1e-12
+    assert M.energy(t, params, smoothing=delta) == pytest.approx(Wd, rel=1e-14)
+
+
+# ------------------------------------------------------------------------- neighbour lists
+def test_neighbour_lists_reuse_and_rebuild(params):
+    t = _tissue(params, seed=6)
+    nl = M.build_neighbour_lists(t, params)
+    assert nl.rebuilds == 1
+    W0 = M.energy(t, params, nl)
+    # a small move keeps the lists and gives the same energy as fresh lists
+    t2 = t.copy()
+    t2.Y[:5] += 0.05
+    t2.R *= 1.01
+    W2 = M.energy(t2, params, nl)
+    assert nl.rebuilds == 1
+    assert W2 == M.energy(t2, params)  # bit-identical: sorted lists, zero terms add nothing
+    assert W2 != W0
+    # a fibre moved by more than skin/2 forces a rebuild
+    t3 = t.copy()
+    t3.Y[0] += params.neighbour_skin
+    M.energy(t3, params, nl)
+    assert nl.rebuilds == 2
+    # a grown cell eats the skin too
+    t4 = t.copy()
+    t4.R[0] += params.neighbour_skin
+    M.energy(t4, params, nl)
+    assert nl.rebuilds == 3
+    # lists contain every interacting pair: compare with brute-force candidate sets
+    X, Y = wrap_positions(t.X, t.box_length), wrap_positions(t.Y, t.box_length)
+    d = minimal_image(X[:, None] - Y[None], t.box_length)
+    reach = 0.5 * (2 * np.sqrt(0.36 + (params.d0 + t.R.max()) ** 2) + params.solver_kink_smoothing)
+    need = set(map(tuple, np.argwhere(np.hypot(d[..., 0], d[..., 1]) <= reach).tolist()))
+    nl = M.build_neighbour_lists(t, params)
+    assert need <= set(map(tuple, nl.cell_fibre.tolist()))
+
+
+# --------------------------------------------------------------------------- strength law
+def test_cell_fiber_strength_matches_reference(params):
+    for seed in (0, 7):
+        t = _tissue(params, seed=seed)
+        a = M.cell_fiber_strength(t, params)
+        b = M.cell_fiber_strength_reference(t, params)
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+        assert a.min() >= params.W0 and a.max() <= params.W1
+        assert a.std() > 0.1
+    assert np.all(M.cell_fiber_strength(t, params.replace(W_cell_law="constant")) == params.W0)
+
+
+def test_cell_fiber_strength_hand_cases(params):
+    L = params.box_length
+    W0, W1 = params.W0, params.W1
+    # three parallel fibres close together (across the boundary) -> W1; an isolated one -> W0
+    Y = wrap_positions(np.array([[L / 2 - 0.1, 0.0], [L / 2 + 0.2, 0.3], [L / 2 + 0.1, -0.3], [0.0, 3.0]]), L)
+    t = Tissue(box_length=L, Y=Y, theta=np.array([0.4, 0.4, 0.4 - np.pi, 1.0]))
+    w = M.cell_fiber_strength(t, params)
+    np.testing.assert_allclose(w, [W1, W1, W1, W0], rtol=1e-12)
+    # two parallel fibres only: fewer than al_min_neighbours -> W0
+    t = Tissue(box_length=L, Y=Y[:2], theta=np.array([0.4, 0.4]))
+    np.testing.assert_allclose(M.cell_fiber_strength(t, params), [W0, W0])
+    # 3 along x, 1 along y: S = |3 - 1| / 4 = 1/2
+    Yc = np.array([[0.0, 0.0], [0.1, 0.1], [0.2, 0.0], [0.0, 0.2]])
+    t = Tissue(box_length=L, Y=Yc, theta=np.array([0.0, 0.0, 0.0, np.pi / 2]))
+    np.testing.assert_allclose(M.cell_fiber_strength(t, params), W0 + 0.5 * (W1 - W0), rtol=1e-12)
+    # 2 along x, 2 along y: isotropic -> W0
+    t = Tissue(box_length=L, Y=Yc, theta=np.array([0.0, 0.0, np.pi / 2, -np.pi / 2]))
+    np.testing.assert_allclose(M.cell_fiber_strength(t, params), W0, atol=1e-12)
+
+
+# ---------------------------------------------------------------------------- constraints
+def test_constraint_violations_and_projection(params):
+    t = _tissue(params, seed=8)
+    ov, le = M.constraint_violations(t, params)
+    assert ov == 0.0 and le < 1e-12  # random_tissue: separated cells, links at the crossings
+    bad = t.copy()
+    bad.X[1] = wrap_positions((bad.X[0] + [0.5 * (bad.R[0] + bad.R[1]), 0.0])[None], t.box_length)[0]
+    k = bad.pairs[0, 0]
+    bad.Y[k] += [0.05, -0.03]
+    ov, le = M.constraint_violations(bad, params)
+    assert ov == pytest.approx(0.5, abs=1e-9) or ov > 0.5
+    assert le == pytest.approx(np.hypot(0.05, 0.03) / L_F, rel=1e-9)
+    # brute-force check of the overlap measure
+    d = minimal_image(bad.X[:, None] - bad.X[None], bad.box_length)
+    s = bad.R[:, None] + bad.R[None]
+    rel = (s - np.hypot(d[..., 0], d[..., 1])) / s
+    np.fill_diagonal(rel, 0)
+    assert ov == pytest.approx(rel.max(), rel=1e-12)
+    fixed = M.project_constraints(bad, params)
+    ov2, le2 = M.constraint_violations(fixed, params)
+    assert ov2 <= params.solver_projection_tol_factor * params.overlap_tol + 1e-12
+    assert le2 <= params.link_tol
+
+
+# ---------------------------------------------------------------------------------- relax
+@pytest.fixture(scope="module")
+def relaxed(params):
+    """A relaxed state: smaller tissue (side 10, 60 fibres, 4 cells) relaxed to stationarity."""
+    p = Params(domain_area=100.0, n_fibers=60, N_omega=100, solver_max_iter=3000, solver_energy_rtol=1e-8)
+    t = random_tissue(p, seed=3, n_cells=4)
+    out, info = M.relax(t, p)
+    return p, t, out, info
+
+
+def test_relax_from_random_state(relaxed):
+    p, t0, t, info = relaxed
+    assert info.converged
+    assert info.energy < 0.5 * info.energy_start
+    assert info.energy == pytest.approx(M.energy(t, p), rel=1e-12)
+    ov, le = M.constraint_violations(t, p)
+    assert ov <= p.overlap_tol and le <= p.link_tol
+    assert ov == pytest.approx(info.max_overlap, abs=1e-15) and le == pytest.approx(info.max_link_error, abs=1e-15)
+    # canonical form: wrapped positions, theta in [-pi/2, pi/2), attachment points preserved
+    half = t.box_length / 2
+    assert np.all((t.X >= -half) & (t.X < half)) and np.all((t.Y >= -half) & (t.Y < half))
+    assert np.all((t.theta >= -np.pi / 2) & (t.theta < np.pi / 2))
+    assert np.array_equal(t.pairs, t0.pairs) and np.abs(t.ell).max() <= L_F / 2 + 1e-12
+
+
+def test_relax_from_perturbed_feasible_state(relaxed):
+    p, _, t, _ = relaxed
+    rng = np.random.default_rng(1)
+    pert = t.copy()
+    linked = np.zeros(t.n_fibers, bool)
+    linked[t.pairs.ravel()] = True
+    free = np.flatnonzero(~linked)
+    pert.Y[free] += rng.normal(0, 1e-3, (len(free), 2))
+    pert.theta[free] += rng.normal(0, 1e-3, len(free))
+    ov, le = M.constraint_violations(pert, p)
+    assert ov <= p.solver_projection_tol_factor * p.overlap_tol and le <= p.solver_projection_trigger * p.link_tol
+    out, info = M.relax(pert, p)
+    assert info.energy_start == pytest.approx(M.energy(pert, p), rel=1e-12)
+    assert info.energy <= info.energy_start
+    ov, le = M.constraint_violations(out, p)
+    assert ov <= p.overlap_tol and le <= p.link_tol
+    # a second relax changes almost nothing
+    again, info2 = M.relax(out, p)
+    assert _max_move(again, out) < 1e-3
+    assert info2.energy <= info.energy
+
+
+def test_relax_grown_cells(relaxed):
+    """Cells grown by 1 % (overlaps beyond the tolerance) and jittered: constraints restored."""
+    p, _, t, _ = relaxed
+    rng = np.random.default_rng(2)
+    pert = t.copy()
+    pert.R *= 1.01
+    pert.X += rng.normal(0, 1e-3, pert.X.shape)
+    out, info = M.relax(pert, p)
+    ov, le = M.constraint_violations(out, p)
+    assert ov <= p.overlap_tol and le <= p.link_tol
+    assert info.iterations >= 1 and math.isfinite(info.energy)
+
+
+def test_relax_restores_constraints_from_infeasible_state(params):
+    t = _tissue(params, seed=9)
+    L = t.box_length
+    # a new small cell inside an existing one, a pair of strongly overlapping cells, a displaced link
+    t.add_cells([t.X[0] + [0.05, 0.02]], [0.1], [0.5])
+    t.X[2] = wrap_positions((t.X[1] + [0.3 * (t.R[1] + t.R[2]), 0.1])[None], L)[0]
+    k, m = t.pairs[0]
+    t.Y[m] += [0.08, 0.05]
+    t.theta[m] += 0.05
+    ov, le = M.constraint_violations(t, params)
+    assert ov > 0.5 and le > 0.05
+    out, info = M.relax(t, params)
+    ov, le = M.constraint_violations(out, params)
+    assert ov <= params.overlap_tol and le <= params.link_tol
+    assert info.max_overlap == ov and info.max_link_error == le  # measured on the returned state
+    assert np.isfinite(out.X).all() and np.isfinite(out.Y).all()
+
+
+def test_relax_computes_missing_strengths(params):
+    t = _tissue(params, seed=10)
+    t.W_cell[:] = np.nan
+    out, _ = M.relax(t, params.replace(solver_max_iter=3))
+    np.testing.assert_allclose(out.W_cell, M.cell_fiber_strength(t, params))
+
+
+def _shifted(t, shift):
+    s = t.copy()
+    s.X = wrap_positions(s.X + shift, t.box_length)
+    s.Y = wrap_positions(s.Y + shift, t.box_length)
+    return s
+
+
+def _assert_shifted(a, b, shift, tol):
+    L = a.box_length
+    assert np.abs(minimal_image(b.X - a.X - shift, L)).max(initial=0.0) < tol
+    assert np.abs(minimal_image(b.Y - a.Y - shift, L)).max() < tol
+    assert np.abs(b.theta - a.theta).max() < tol
+    np.testing.assert_allclose(b.ell, a.ell, atol=tol)
+
+
+def test_relax_translation_invariance(params, relaxed):
+    t = _tissue(params, seed=11)
+    L = t.box_length
+    shift = np.array([0.5 * L + 0.3, -L / 3])
+    s = _shifted(t, shift)
+    assert M.energy(s, params) == pytest.approx(M.energy(t, params), rel=1e-12)
+    # a few iterations from a random state (far from equilibrium the descent amplifies rounding
+    # differences, e.g. near the repelling tips of the potential: keep it short)
+    p = params.replace(solver_max_iter=8)
+    a, ia = M.relax(t, p)
+    b, ib = M.relax(s, p)
+    assert ia.iterations == ib.iterations == 8
+    assert ia.energy == pytest.approx(ib.energy, rel=1e-12)
+    _assert_shifted(a, b, shift, 1e-9)
+    # the warm path to convergence: a perturbed equilibrium (grown, jittered cells)
+    p, _, eq, _ = relaxed
+    pert = eq.copy()
+    pert.R *= 1.005
+    pert.X += np.random.default_rng(3).normal(0, 1e-3, pert.X.shape)
+    shift = np.array([-0.4 * eq.box_length, 0.5 * eq.box_length + 0.01])
+    a, ia = M.relax(pert, p)
+    b, ib = M.relax(_shifted(pert, shift), p)
+    assert ia.iterations == ib.iterations and ia.iterations > 1
+    _assert_shifted(a, b, shift, 1e-9)
+
+
+def test_relax_is_deterministic(params):
+    t = _tissue(params, seed=12)
+    p = params.replace(solver_max_iter=40)
+    a, ia = M.relax(t, p)
+    b, ib = M.relax(t.copy(), p)
+    assert a.identical_to(b)
+    assert ia == ib
+    # reusing neighbour lists built elsewhere does not change the result
+    nl = M.build_neighbour_lists(t, p)
+    nl.solver_scale = 1.0
+    c, _ = M.relax(t, p, nl)
+    assert a.identical_to(c)
+
+
+def test_relax_reuses_neighbour_lists(relaxed):
+    p, _, t, _ = relaxed
+    out, info = M.relax(t, p)
+    nl = info.neighbour_lists
+    grown = out.copy()
+    grown.R = np.cbrt(grown.R**3 + 7e-4)
+    _, info2 = M.relax(grown, p, nl)
+    assert info2.neighbour_lists is nl
+    assert info2.neighbour_rebuilds == 0
+
+
+def test_relax_errors(params):
+    t = _tissue(params, seed=13)
+    bad = t.copy()
+    bad.X[0, 0] = np.nan
+    with pytest.raises(M.RelaxError, match="non-finite"):
+        M.relax(bad, params)
+    bad = t.copy()
+    bad.theta[3] = np.inf
+    with pytest.raises(M.RelaxError):
+        M.relax(bad, params)
+    # three mutually overlapping cells, zero tolerance, one iteration and one sweep
+    cl = t.copy()
+    cl.X[:3] = cl.X[0] + np.array([[0.0, 0.0], [0.2, 0.0], [0.1, 0.15]])
+    p0 = params.replace(overlap_tol=0.0, link_tol=0.0, solver_max_iter=1, solver_projection_iter=1)
+    with pytest.raises(M.RelaxError, match="constraints still violated"):
+        M.relax(cl, p0)
+    # an impossible packing: 12 discs of radius 1.6 cover 96.5 > 90.7, the densest packing of a box of side 10
+    rng = np.random.default_rng(0)
+    L = 10.0
+    packed = Tissue(box_length=L, X=rng.uniform(-5, 5, (12, 2)), R=np.full(12, 1.6), eta=np.zeros(12),
+                    Y=rng.uniform(-5, 5, (20, 2)), theta=rng.uniform(-1.5, 1.5, 20), W_cell=np.full(20, 10.0))
+    with pytest.raises(M.RelaxError, match="overlap"):
+        M.relax(packed, Params(domain_area=100.0, solver_max_iter=5))
+
+
+def test_relax_pushes_fibre_out_of_cell(params):
+    """A fibre lying across a cell (near the ridge of the potential, where the gradient almost
+    vanishes) is pushed out of the support: W = 0 at the end."""
+    L = params.box_length
+    t = _one_fibre_tissue(L, [L / 2 - 0.05, 0.0], 0.5, [-L / 2 + 0.05, 0.02], 0.3)  # across the boundary
+    assert M.energy(t, params) > 3.0
+    out, info = M.relax(t, params)
+    assert info.converged and info.energy == 0.0
+    r = minimal_image(out.X[0] - out.Y[0], L)
+    e = 0.6 * np.array([np.cos(out.theta[0]), np.sin(out.theta[0])])
+    g = 2 * math.sqrt(0.36 + 0.9**2)
+    assert np.hypot(*(r + e)) + np.hypot(*(r - e)) >= g
+
+
+@pytest.mark.parametrize("variant", [{"pair_count": "ordered"}, {"repel_linked": False},
+                                     {"solver_kink_smoothing": 0.0}, {"W_cell_law": "constant"}])
+def test_relax_variants(params, variant):
+    p = params.replace(solver_max_iter=30, **variant)
+    t = _tissue(p, seed=14)
+    out, info = M.relax(t, p)
+    assert info.energy < info.energy_start
+    assert info.energy == pytest.approx(M.energy(out, p), rel=1e-12)
+    ov, le = M.constraint_violations(out, p)
+    assert ov <= p.overlap_tol and le <= p.link_tol
+
+
+# ------------------------------------------------------------- constraint kernels vs their twins
+def _linked_tissue(params, seed):
+    """Dense links (every crossing linked) so that clusters with loops occur."""
+    t = random_tissue(params, seed=seed, n_cells=12, link_prob=1.0)
+    assert t.n_links > 60
+    return t
+
+
+def test_link_clusters_match_reference(params):
+    t = _linked_tissue(params, 20)
+    order, starts = M._link_clusters(t.pairs, t.n_fibers)
+    lab = M.link_clusters_reference(t.pairs, t.n_fibers)[order]
+    assert sorted(order.tolist()) == list(range(t.n_links))
+    for a, b in zip(starts[:-1], starts[1:]):
+        assert len(set(lab[a:b])) == 1
+    assert len(set(lab)) == len(starts) - 1 > 5
+    assert np.diff(starts).max() > 3  # some clusters are not single links
+
+
+def test_tangent_projection_matches_dense_reference(params):
+    t = _linked_tissue(params, 21)
+    order, starts = M._link_clusters(t.pairs, t.n_fibers)
+    pairs, ell = t.pairs[order], t.ell[order]
+    _, gX, gY, gth = M.energy_and_gradient(t, params)
+    w = params.solver_theta_factor
+    rY, rth, _ = M.tangent_projection_reference(t.theta, pairs, ell, w, gY, gth)
+    gY2, gth2 = gY.copy(), gth.copy()
+    mu = np.zeros((len(pairs), 2))
+    its = M._tangent_links(t.theta, pairs, ell, w, gY2, gth2, mu, 1e-12, 5000, starts)
+    assert its > 0
+    np.testing.assert_allclose(gY2, rY, atol=1e-7 * np.abs(gY).max())
+    np.testing.assert_allclose(gth2, rth, atol=1e-7 * np.abs(gth).max())
+    # the projected step does not change Psi to first order: J M g_T = 0
+    b = np.empty((len(pairs), 2))
+    pk, pm, P = np.empty((len(pairs), 2)), np.empty((len(pairs), 2)), np.empty((len(pairs), 3))
+    M._links_geometry(t.theta, pairs, ell, w, pk, pm, P)
+    M._links_JM(pairs, ell, pk, pm, w, gY2, gth2, b, 0, len(pairs))
+    assert np.abs(b).max() < 1e-8 * np.abs(gY).max()
+    assert np.abs(gY2 - gY).max() > 1e-3  # the projection did something
+
+
+def test_link_projections_match_reference(params):
+    t = _linked_tissue(params, 22)
+    order, starts = M._link_clusters(t.pairs, t.n_fibers)
+    pairs, ell = t.pairs[order], t.ell[order]
+    rng = np.random.default_rng(0)
+    Y0 = t.Y + rng.normal(0, 0.01, t.Y.shape)
+    th0 = t.theta + rng.normal(0, 0.01, t.n_fibers)
+    tol = 1e-4
+    Y, th = Y0.copy(), th0.copy()
+    M._project_links_gs(Y, th, pairs, ell, t.box_length, params.solver_theta_factor, tol, 5, starts)
+    rY, rth = M.project_links_gs_reference(Y0, th0, pairs, ell, t.box_length, params.solver_theta_factor, tol, 5)
+    np.testing.assert_allclose(Y, rY, atol=1e-12)
+    np.testing.assert_allclose(th, rth, atol=1e-12)
+    # Newton reaches the target on every cluster, loops included
+    Y, th = Y0.copy(), th0.copy()
+    nn, cg, worst = M._project_links_newton(Y, th, pairs, ell, t.box_length, params.solver_theta_factor,
+                                            1e-10, 50, 5000, starts)
+    assert worst <= 1e-10 and 1 <= nn <= 10
+    s = t.copy()
+    s.Y, s.theta = Y, th
+    assert s.link_errors().max() <= 1e-10
+    assert M._link_errors_max(Y, th, pairs, ell, t.box_length) == pytest.approx(s.link_errors().max(), abs=1e-15)
+
+
+def test_cell_projection_matches_reference(params):
+    rng = np.random.default_rng(5)
+    L = params.box_length
+    X0 = wrap_positions(rng.normal(0, 0.3, (8, 2)) + [L / 2, 0.0], L)  # a jammed clump on the boundary
+    R = rng.uniform(0.15, 0.3, 8)
+    t = Tissue(box_length=L, X=X0, R=R, eta=np.zeros(8))
+    nl = M.build_neighbour_lists(t, params)
+    X = X0.copy()
+    sweeps, w = M._project_cells_kernel(X, R, nl.cell_cell, L, 1e-6, 300)
+    rX, rs, rw = M.project_cells_reference(X0, R, L, 1e-6, 300)
+    assert sweeps == rs > 1 and w <= 1e-6
+    np.testing.assert_allclose(minimal_image(X - rX, L), 0.0, atol=1e-12)
