@@ -225,7 +225,8 @@ def test_two_crossed_bundles_at_90_degrees():
     # Bundle 2: 4 vertical fibres at x = -0.45, -0.15, 0.15, 0.45 spanning y in [-0.15, 1.05].
     # |sin 90| = 1 >= sin 45: no neighbours across bundles -> two clusters of 4, lambda+ = 1 each,
     # A = (4 + 4)/8 = 1. Every horizontal fibre crosses every vertical one: 16 crossings.
-    # Linking the first 6 crossings: link fraction 6/16.
+    # Linking the first 6 crossings: link fraction 6/16 (the structures keep the 10 unlinked
+    # crossings; a linked pair counts once, at its link point).
     Y1, t1 = bundle(4, 0.0, 0.0, 0.0)
     Y2 = np.array([[x, 0.45] for x in (-0.45, -0.15, 0.15, 0.45)])
     t2 = np.full(4, -math.pi / 2)
@@ -233,7 +234,7 @@ def test_two_crossed_bundles_at_90_degrees():
     T = tissue(Y=Y, theta=th, link=lambda n: np.arange(n) < 6)
     s = structures(T, P)
     assert s.n_fiber_clusters == 2
-    assert len(s.crossing_points) == 16
+    assert len(s.crossing_points) == 10 and len(s.link_points) == 6
     q = quantify(T, P, "domain")
     assert q["A"] == pytest.approx(1.0)
     assert q["n_links"] == 6 and q["link_fraction"] == pytest.approx(6 / 16)

@@ -77,11 +77,47 @@ class Params:
                                 "safety against the 1/r curvature at fibre tips")
     solver_max_iter: int = _d(400, "maximal number of minimiser iterations per relaxation",
                               "model-notes sec. 4 suggests 200-500")
-    solver_energy_rtol: float = _d(1e-6, "stop when the energy decrease per iteration is below rtol*|W| + atol",
-                                   "stationarity test of the projected-gradient iteration")
+    solver_energy_rtol: float = _d(1e-4, "stop when the energy decrease per iteration is below rtol*|W| + atol",
+                                   "stationarity test of the projected-gradient iteration; the fibre network "
+                                   "creeps (glassy landscape: ~1e-5 |W| per iteration for thousands of "
+                                   "iterations), so a tighter value mostly buys creep: at paper size 1e-4 costs "
+                                   "~3 ms per time step, 1e-5 ~25 ms, 1e-6 ~150 ms (mechanics engineer's "
+                                   "benchmark, docs/model.md)")
     solver_energy_atol: float = _d(1e-6, "absolute part of the stationarity test", "see solver_energy_rtol")
     solver_projection_iter: int = _d(200, "maximal Gauss-Seidel sweeps of one constraint projection",
                                      "projection converges in a few sweeps; cap as a safety")
+    # (mechanics engineer) numerics of the projected-gradient minimiser, ecmfate.mechanics.relax
+    solver_kink_smoothing: float = _d(0.02, "width delta (in units of d) over which the minimiser rounds the kink "
+                                      "of every elementary potential at its support boundary d = g",
+                                      "pure numerics: at equilibrium hundreds of pairs sit exactly on a support "
+                                      "boundary and plain descent on the exact W stalls there; relax descends on "
+                                      "W_delta (each term changed by at most W~ delta / (4 g)) and returns the "
+                                      "iterate with the lowest exact W. 0: the exact W")
+    solver_armijo: float = _d(0.1, "sufficient-decrease constant sigma of the Armijo test "
+                              "W(z') <= W(z) + sigma grad W . (z' - z)",
+                              "pure numerics: with a tiny sigma, long steps that barely lower the energy are "
+                              "accepted and then trip the stall test")
+    solver_step_max_factor: float = _d(16.0, "the step tau may double after each first-try accepted step up "
+                                       "to this factor times solver_step",
+                                       "pure numerics: lets the descent speed up where the energy is smooth; "
+                                       "solver_max_step still caps every displacement")
+    solver_min_step_factor: float = _d(2.0**-20, "backtracking stops (stationary point) when tau falls below "
+                                       "this factor times solver_step", "pure numerics")
+    solver_projection_tol_factor: float = _d(0.01, "projections aim at this fraction of overlap_tol / link_tol",
+                                             "pure numerics: accepted iterates then satisfy the tolerances "
+                                             "with margin")
+    solver_projection_trigger: float = _d(0.5, "the link projection runs only when max |Psi| exceeds this "
+                                          "fraction of link_tol * L_f",
+                                          "pure numerics: hysteresis between trigger and target keeps nearly "
+                                          "degenerate link loops from being re-projected (with large moves) at "
+                                          "every step")
+    solver_gs_sweeps: int = _d(50, "Gauss-Seidel sweeps on the links before switching to the Newton projection",
+                               "pure numerics: Gauss-Seidel stalls on redundant link loops (triangles of "
+                               "mutually linked fibres); Newton with CG does not")
+    solver_cg_rtol: float = _d(1e-5, "relative residual of the CG solve that projects the gradient onto the "
+                               "tangent space of the link constraints", "pure numerics")
+    solver_cg_max_iter: int = _d(1000, "cap on CG iterations per linear solve of the link projections",
+                                 "pure numerics (safety)")
     overlap_tol: float = _d(1e-3, "allowed relative cell overlap (R_i+R_j-|X_i-X_j|)/(R_i+R_j)",
                             "issue 2 default tolerance")
     link_tol: float = _d(1e-3, "allowed link error |Psi_km| / L_f", "issue 2 default tolerance")
@@ -152,9 +188,13 @@ class Params:
     t_homeostasis: float = _d(40.0, "duration of the homeostasis phase (t_ref)",
                               "not in the paper: cells are born within ~3 t_ref and reach R_max ~20 t_ref "
                               "later (model-notes sec. 9.1)", symbol="t_hom")
-    homeostasis_cell_cap: bool = _d(True, "stop cell insemination during homeostasis at n_cells_target cells",
-                                    "the paper gives N_a = 190 as an outcome but not the mechanism; nu_a(X) alone "
-                                    "keeps inseminating (model-notes sec. 9.1 fallback)")
+    cell_population_cap: str = _d("always", "no cell insemination while the tissue holds n_cells_target cells: "
+                                  "'always' (homeostasis and reconstruction), 'homeostasis' (before the injury "
+                                  "only) or 'never' (the paper's nu_a(X) alone)",
+                                  "the paper gives N_a = 190 as an outcome but not the mechanism; nu_a(X) alone "
+                                  "keeps inseminating (648-656 cells after 40 t_ref at paper size); the cap is the "
+                                  "model-notes sec. 9.1 fallback, kept after the injury so that both phases share "
+                                  "one rule (measured variants in docs/model.md sec. 6)")
     t_reconstruction: float = _p(80.0, "duration of the reconstruction phase after the injury (t_ref)")
     record_every: int = _d(1, "write one time-series row every this many steps", "output size only")
     snapshot_every: float = _d(10.0, "regular snapshot interval (t_ref)", "output size only")
@@ -202,6 +242,9 @@ class Params:
             raise ParameterError(f"parameter 'W_cell_law' must be 'local_nematic' or 'constant', got {self.W_cell_law!r}")
         if self.pair_count not in ("unordered", "ordered"):
             raise ParameterError(f"parameter 'pair_count' must be 'unordered' or 'ordered', got {self.pair_count!r}")
+        if self.cell_population_cap not in ("always", "homeostasis", "never"):
+            raise ParameterError("parameter 'cell_population_cap' must be 'always', 'homeostasis' or 'never', "
+                                 f"got {self.cell_population_cap!r}")
         if self.growth_noise not in ("per_cell", "per_step"):
             raise ParameterError(f"parameter 'growth_noise' must be 'per_cell' or 'per_step', got {self.growth_noise!r}")
         if self.sph_boundary_x not in ("periodic", "neumann"):
@@ -266,7 +309,8 @@ class Params:
 
     #: parameters that first matter after the injury (the homeostasis never reads them)
     RECONSTRUCTION_ONLY = ("t_reconstruction", "nu_f", "P_f", "nu_R", "nu_D", "diamond_side", "diamond_half_angle",
-                           "h_sph", "rho_R_star", "d0_sph", "m_sph", "D_radius", "cfl")
+                           "h_sph", "rho_R_star", "d0_sph", "m_sph", "D_radius", "cfl",
+                           "sph_boundary_x", "sph_max_substeps")
     #: parameters read only by the quantifiers
     QUANTIFIER_ONLY = ("eps_a_factor", "tau_f", "E0", "A0", "N_C0", "N_E0", "A_min_cluster_size")
 

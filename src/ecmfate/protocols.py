@@ -171,7 +171,8 @@ def _run_phase(tissue: Tissue, params: Params, gen: np.random.Generator, duratio
             events.grow_cells(tissue, params, gen)
             events.update_links(tissue, params, gen)
             tissue.W_cell = mechanics.cell_fiber_strength(tissue, params)
-            tissue, info = mechanics.relax(tissue, params)
+            tissue, info = mechanics.relax(tissue, params, nl)
+            nl = info.neighbour_lists  # Verlet lists (and warm start) carried to the next step
             if not math.isfinite(info.energy):
                 raise SimulationError(f"energy is {info.energy} after relaxation")
             if injury_processes and tissue.n_signals:
@@ -197,7 +198,7 @@ def homeostasis(params: Params, seed: int, progress: bool = False) -> ProtocolRu
 
     Cells are inseminated by nu_a(X) with rho_R = 0 (no signals), grow, and fibres link
     and unlink with the tissue's (chi_l, nu_d); no fibre or signal insemination. The cell
-    population is capped at ``n_cells_target`` when ``homeostasis_cell_cap`` is on
+    population is capped at ``n_cells_target`` when ``cell_population_cap`` is on
     (documented in docs/model.md). The last snapshot has phase "homeostasis"."""
     initial = initial_network(params, seed)
     gen = rng_mod.stream(seed, "homeostasis", params.physics_json())
@@ -205,8 +206,8 @@ def homeostasis(params: Params, seed: int, progress: bool = False) -> ProtocolRu
 
     start, info0 = relax(initial, params)
     start.phase = "initial"
-    cap = params.n_cells_target if params.homeostasis_cell_cap else None
-    tissue, snaps, rows = _run_phase(start, params, gen, params.t_homeostasis, "homeostasis", False, cap,
+    cap = params.n_cells_target if params.cell_population_cap != "never" else None
+    tissue, snaps, rows = _run_phase(start.copy(), params, gen, params.t_homeostasis, "homeostasis", False, cap,
                                      "homeostasis", progress)
     if not snaps or snaps[-1].t != tissue.t:
         snaps.append(tissue.copy())
@@ -228,7 +229,8 @@ def reconstruct(pre_injury: Tissue, injured: Tissue, params: Params, seed: int,
                 progress: bool = False) -> ProtocolRun:
     """The repair phase: ``t_reconstruction`` t_ref with every process on (fibre diamonds
     at nu_f* with P_f, signals at nu_R* dying at nu_D*, SPH transport, cell insemination
-    by nu_a(X) including rho_R, growth, linking). Snapshot 0 is the pre-injury tissue
+    by nu_a(X) including rho_R, growth, linking); the cell population cap of the
+    homeostasis (``cell_population_cap``) stays in force. Snapshot 0 is the pre-injury tissue
     (phase "homeostasis") and snapshot 1 the injured one, so the file is self-contained for
     Upsilon."""
     if pre_injury.phase != "homeostasis":
@@ -239,7 +241,8 @@ def reconstruct(pre_injury: Tissue, injured: Tissue, params: Params, seed: int,
                          "run 'ecmfate injure' first")
     gen = rng_mod.stream(seed, "reconstruction", params.physics_json())
     tissue = injured.copy()
-    tissue, snaps, rows = _run_phase(tissue, params, gen, params.t_reconstruction, "reconstruction", True, None,
+    cap = params.n_cells_target if params.cell_population_cap == "always" else None
+    tissue, snaps, rows = _run_phase(tissue, params, gen, params.t_reconstruction, "reconstruction", True, cap,
                                      "reconstruction", progress)
     first = [pre_injury.copy(), injured.copy()]
     return ProtocolRun(snapshots=first + snaps,

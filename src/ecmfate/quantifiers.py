@@ -37,7 +37,9 @@ of a per-agent quantity of the agent's whole cluster:
 * N_C: 100 * sum_{c: n_c>5} Card(C_c & region)/n_c / N_cells(region), i.e. a cluster straddling the
   wound edge counts for the wound with the fraction of its members inside;
 * A: sum_c lambda+_c Card(c & region) / N_F(region), with lambda+_c of the whole cluster;
-* links and crossings count for the region where their attachment / crossing point lies.
+* links and crossings count for the region where their attachment / crossing point lies; the link
+  fraction is links / (pairs that cross or are linked): a linked pair counts once, at its link
+  point, even after the alignment torque turned it (nearly) parallel so that it no longer crosses.
 
 For ``"domain"`` these are exactly the paper's formulas. Empty regions give 0 for E, N_C, A and
 the link fraction (no division by zero, no warnings).
@@ -326,6 +328,11 @@ def structures(tissue: Tissue, params: Params) -> Structures:
 
     if m:
         cr, s, _ = crossing_pairs(Y, theta, params.L_f, L)
+        # crossings of *unlinked* pairs: a linked pair counts once, at its link point, even when
+        # the alignment torque has turned it (nearly) parallel so that the segments no longer cross
+        if tissue.n_links and len(cr):
+            linked = np.isin(cr[:, 0] * m + cr[:, 1], tissue.pairs[:, 0] * m + tissue.pairs[:, 1])
+            cr, s = cr[~linked], s[~linked]
         k = cr[:, 0]
         cpts = wrap_positions(Y[k] + s[:, None] * np.stack([np.cos(theta[k]), np.sin(theta[k])], 1), L)
     else:
@@ -362,7 +369,7 @@ def quantify_structures(tissue: Tissue, s: Structures, params: Params, region: s
     n_cells = int(cmask.sum())
     n_fibers = int(fmask.sum())
     n_links = int(region_mask(s.link_points, L, region).sum())
-    n_cross = int(region_mask(s.crossing_points, L, region).sum())
+    n_cross = int(region_mask(s.crossing_points, L, region).sum()) + n_links  # crossed or linked pairs
 
     # cells: clusters with n_c > 5, in-region members
     big = s.cell_cluster_size > CLUSTER_MIN_SIZE
@@ -392,7 +399,7 @@ def quantify(tissue: Tissue, params: Params, region: str = "wound") -> dict:
     """Structural quantifiers of ``tissue`` in ``region`` (``"wound"`` or ``"domain"``).
 
     Returns a dict with keys n_cells, n_fibers, n_links (agents of the region), link_fraction
-    (links / crossing pairs, 0 without crossings), E, N_C and A (see the module docstring for
+    (links / pairs that cross or are linked, 0 without any), E, N_C and A (see the module docstring for
     the formulas and the region rule). Clusters are always built from all agents."""
     if region not in REGIONS:
         raise ValueError(f"unknown region {region!r}; expected one of {REGIONS}")
