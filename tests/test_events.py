@@ -18,6 +18,7 @@ from ecmfate.events import (
     inseminate_signals,
     kill_signals,
     poisson_accept,
+    refinement,
     sample_points,
     update_links,
 )
@@ -319,8 +320,18 @@ def test_signal_insemination_and_death_statistics():
     for _ in range(10):
         t, n = inseminate_signals(t, f, p, rng)
         total += n
-    within_3_sigma(total, 10 * p.N_omega, 1 - math.exp(-nu * p.sample_area * p.dt))
+    # nu S dt = 0.9: the sample is refined to k points per box so that each acceptance
+    # probability stays <= poisson_max_probability, and the count approaches the Poisson mean
+    k = refinement(p.nu_R, p)
+    assert k == 10 and 1 - math.exp(-nu * p.sample_area / k * p.dt) <= p.poisson_max_probability
+    within_3_sigma(total, 10 * k * p.N_omega, 1 - math.exp(-nu * p.sample_area / k * p.dt))
+    assert abs(total / 10 - nu * p.domain_area * p.dt) < 0.06 * nu * p.domain_area * p.dt
     assert t.n_signals == total
+    # the paper's plain rule (no refinement) saturates: far fewer events than the Poisson mean
+    p0 = p.replace(poisson_max_probability=0.0)
+    assert refinement(p0.nu_R, p0) == 1
+    t0, n0 = inseminate_signals(Tissue(p.box_length), f, p0, np.random.default_rng(3))
+    within_3_sigma(n0, p.N_omega, 1 - math.exp(-nu * p.sample_area * p.dt))
     pk = Params(nu_D=2.0, dt=0.1)
     t = Tissue(p.box_length, Z=rng.uniform(-p.x_max, p.x_max, (5000, 2)))
     Z0 = t.Z.copy()

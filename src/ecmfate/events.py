@@ -28,7 +28,8 @@ from .params import Params
 from .state import Tissue, minimal_image, wrap_angles, wrap_positions
 
 __all__ = [
-    "event_probability", "growth_increment", "sample_points", "poisson_accept", "update_links", "grow_cells",
+    "event_probability", "growth_increment", "refinement", "sample_points", "poisson_accept", "update_links",
+    "grow_cells",
     "inseminate_cells", "diamond", "diamonds", "inseminate_fibers", "inseminate_signals",
     "kill_signals", "injure", "in_injury_band",
 ]
@@ -40,18 +41,33 @@ def event_probability(rate, dt: float) -> np.ndarray:
     return -np.expm1(-np.asarray(rate, float) * dt)
 
 
-def sample_points(params: Params, rng: np.random.Generator) -> np.ndarray:
-    """N_Omega points uniform in Omega = [-x_max, x_max)^2, shape (N_Omega, 2)."""
+def refinement(nu_star: float, params: Params) -> int:
+    """Number k of sample points per PIC box for a process of maximal rate ``nu_star``.
+
+    The paper draws N_Omega points per step and accepts each with probability
+    1 - exp(-nu(X) S dt): at most one event per point and step, so the realised rate
+    saturates when nu S dt is not small (nu_R* = 20, S = 0.9, dt = 0.05: 59 % per point,
+    an effective rate of 13 instead of 20). Drawing k N_Omega points of area S/k keeps the
+    paper's rule and makes every acceptance probability <= ``poisson_max_probability``;
+    k = 1 whenever the paper's plain rule already satisfies it."""
+    p_max = params.poisson_max_probability
+    x = nu_star * params.sample_area * params.dt
+    return max(1, int(math.ceil(x / p_max - 1e-12))) if p_max > 0 else 1
+
+
+def sample_points(params: Params, rng: np.random.Generator, k: int = 1) -> np.ndarray:
+    """k N_Omega points uniform in Omega = [-x_max, x_max)^2, shape (k N_Omega, 2)."""
     L = params.box_length
-    return wrap_positions(rng.uniform(-0.5 * L, 0.5 * L, size=(params.N_omega, 2)), L)
+    return wrap_positions(rng.uniform(-0.5 * L, 0.5 * L, size=(k * params.N_omega, 2)), L)
 
 
-def poisson_accept(rate, params: Params, rng: np.random.Generator) -> np.ndarray:
-    """Mask: True with probability 1 - exp(-nu(X) S dt) per sample point (S = params.sample_area).
+def poisson_accept(rate, params: Params, rng: np.random.Generator, k: int = 1) -> np.ndarray:
+    """Mask: True with probability 1 - exp(-nu(X) (S/k) dt) per sample point, S = params.sample_area
+    (k sample points per PIC box, see :func:`refinement`).
 
     Draws exactly len(rate) uniforms."""
     rate = np.asarray(rate, float).reshape(-1)
-    return rng.random(len(rate)) < event_probability(rate * params.sample_area, params.dt)
+    return rng.random(len(rate)) < event_probability(rate * (params.sample_area / k), params.dt)
 
 
 # ------------------------------------------------------------------ links
@@ -122,8 +138,9 @@ def inseminate_cells(tissue: Tissue, fields: Fields, params: Params, rng: np.ran
     cell j is rejected (model-notes sec. 8.2), and of two new cells closer than 2 R_new the
     one with the larger sample index is rejected. Random stream: N_Omega x 2 positions,
     N_Omega acceptance uniforms, then one eta per new cell. Returns (tissue, n_new)."""
-    X = sample_points(params, rng)
-    acc = poisson_accept(nu_a(fields, X, params), params, rng)
+    k = refinement(params.nu_a, params)
+    X = sample_points(params, rng, k)
+    acc = poisson_accept(nu_a(fields, X, params), params, rng, k)
     X = X[acc]
     L = tissue.box_length
     if params.reject_inside_cells and len(X):
@@ -207,8 +224,9 @@ def inseminate_fibers(tissue: Tissue, fields: Fields, params: Params, rng: np.ra
     probability P_f at creation, ell at the intersection. Random stream: N_Omega x 2
     positions, N_Omega acceptance uniforms, one phi per diamond, one uniform per crossing.
     Returns (tissue, n_diamonds, n_external_links)."""
-    X = sample_points(params, rng)
-    acc = poisson_accept(nu_f(fields, X, params), params, rng)
+    k = refinement(params.nu_f, params)
+    X = sample_points(params, rng, k)
+    acc = poisson_accept(nu_f(fields, X, params), params, rng, k)
     X = X[acc]
     phi = rng.uniform(0.0, 2.0 * math.pi, size=len(X))
     if len(X) == 0:
@@ -240,8 +258,9 @@ def inseminate_signals(tissue: Tissue, fields: Fields, params: Params, rng: np.r
     """One signal particle at each accepted point of the nu_R(X) Poisson process.
 
     Random stream: N_Omega x 2 positions, N_Omega acceptance uniforms. Returns (tissue, n_new)."""
-    X = sample_points(params, rng)
-    acc = poisson_accept(nu_R(fields, X, params), params, rng)
+    k = refinement(params.nu_R, params)
+    X = sample_points(params, rng, k)
+    acc = poisson_accept(nu_R(fields, X, params), params, rng, k)
     if acc.any():
         tissue.add_signals(X[acc])
     return tissue, int(acc.sum())

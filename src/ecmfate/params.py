@@ -157,6 +157,12 @@ class Params:
     rho0: float = _d(0.01, "regulariser of the inverse gradient length g = |grad rho|/(rho + rho0)",
                      "not in the paper; must be << 0.05, the density at the wound edge (model-notes sec. 7)",
                      symbol="rho_0")
+    poisson_max_probability: float = _d(0.1, "largest acceptance probability 1 - exp(-nu S dt / k) per insemination "
+                                        "sample point: k sample points per PIC box are drawn as needed",
+                                        "the paper's rule allows at most one event per point and step, which "
+                                        "saturates for nu_R* S dt = 0.9 (59 %, effective rate 13 instead of 20); "
+                                        "refining the sample keeps the rule and removes the dt dependence; 0 = "
+                                        "the paper's N_Omega points always")
     # diamonds of new fibres
     diamond_side: float = _d(1.0, "side of the rhombus of a new fibre diamond",
                              "geometry not in the paper: L_f - 2 * overhang (model-notes sec. 8.4)", symbol="s_r")
@@ -239,14 +245,16 @@ class Params:
         if self.R_new > self.R_max:
             raise ParameterError(f"parameter 'R_new' ({self.R_new}) must be <= 'R_max' ({self.R_max})")
         if self.W_cell_law not in ("local_nematic", "constant"):
-            raise ParameterError(f"parameter 'W_cell_law' must be 'local_nematic' or 'constant', got {self.W_cell_law!r}")
+            raise ParameterError("parameter 'W_cell_law' must be 'local_nematic' or 'constant', "
+                                 f"got {self.W_cell_law!r}")
         if self.pair_count not in ("unordered", "ordered"):
             raise ParameterError(f"parameter 'pair_count' must be 'unordered' or 'ordered', got {self.pair_count!r}")
         if self.cell_population_cap not in ("always", "homeostasis", "never"):
             raise ParameterError("parameter 'cell_population_cap' must be 'always', 'homeostasis' or 'never', "
                                  f"got {self.cell_population_cap!r}")
         if self.growth_noise not in ("per_cell", "per_step"):
-            raise ParameterError(f"parameter 'growth_noise' must be 'per_cell' or 'per_step', got {self.growth_noise!r}")
+            raise ParameterError("parameter 'growth_noise' must be 'per_cell' or 'per_step', "
+                                 f"got {self.growth_noise!r}")
         if self.sph_boundary_x not in ("periodic", "neumann"):
             raise ParameterError("parameter 'sph_boundary_x' must be 'periodic' or 'neumann', "
                                  f"got {self.sph_boundary_x!r}")

@@ -18,8 +18,7 @@ are removed, flipping ``ell`` when an angle is wrapped by pi).
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -95,7 +94,8 @@ class Tissue:
         self.theta = _f1(self.theta, m)
         self.is_new = _f1(self.is_new, m, bool)
         self.W_cell = _f1(self.W_cell, m)
-        self.pairs = np.zeros((0, 2), np.int64) if self.pairs is None else np.ascontiguousarray(self.pairs, np.int64).reshape(-1, 2)
+        self.pairs = (np.zeros((0, 2), np.int64) if self.pairs is None
+                      else np.ascontiguousarray(self.pairs, np.int64).reshape(-1, 2))
         self.ell = _f2(self.ell)
         self.Z = _f2(self.Z)
         if self.phase not in PHASES:
@@ -262,4 +262,5 @@ class Tissue:
         if (self.box_length, self.t, self.phase) != (other.box_length, other.t, other.phase):
             return False
         a, b = self.arrays(), other.arrays()
-        return all(a[k].shape == b[k].shape and np.array_equal(a[k], b[k], equal_nan=(a[k].dtype.kind == "f")) for k in a)
+        return all(a[k].shape == b[k].shape and np.array_equal(a[k], b[k], equal_nan=(a[k].dtype.kind == "f"))
+                   for k in a)

@@ -162,9 +162,9 @@ cleanup() {
     exit "$rc"
 }
 trap cleanup EXIT
-trap 'exit 130' INT
-trap 'exit 143' TERM
-trap 'exit 129' HUP
+trap 'say "interrupted (SIGINT)"; exit 130' INT
+trap 'say "terminated (SIGTERM)"; exit 143' TERM
+trap 'say "hung up (SIGHUP)"; exit 129' HUP
 
 # ------------------------------------------------------------------------ configuration
 read -r PORT_CTLD PORT_SLURMD < <("$BIN/python" - <<'EOF'

@@ -7,8 +7,8 @@
         identical. Figures and videos are only checked for existence (their bytes carry
         timestamps).
     python tests/slurm/slurm_check.py jobs SQUEUE_DUMP SNAKEMAKE_LOG PARTITION ARRAY_RULE...
-        every job Snakemake planned ("Job stats" of its log, less the local target rule
-        `all`) ran as a Slurm job on PARTITION and COMPLETED, nothing failed, and the jobs of
+        every job Snakemake planned ("Job stats" of its log, less the jobs it ran itself:
+        "localrule NAME:", i.e. the target rule `all` and any `localrules:`) ran as a Slurm job on PARTITION and COMPLETED, nothing failed, and the jobs of
         each ARRAY_RULE ran as array tasks. SQUEUE_DUMP is
         `squeue --states=all -h -o '%i|%P|%k|%T'` after the run (MinJobAge keeps the jobs).
 
@@ -128,6 +128,11 @@ def planned_jobs(log_text: str) -> Counter:
     return counts
 
 
+def local_jobs(log_text: str) -> Counter:
+    """Rule -> number of jobs the main Snakemake process ran itself (not submitted)."""
+    return Counter(re.findall(r"^localrule (\w+):", log_text, re.M))
+
+
 def parse_squeue(dump: str) -> list[dict]:
     """Jobs submitted by the executor (comment `rule_<name>[_wildcards_...]`)."""
     jobs = []
@@ -144,9 +149,11 @@ def parse_squeue(dump: str) -> list[dict]:
 def check_jobs(dump: str, log_text: str, partition: str, array_rules: list[str]) -> tuple[list[str], Counter]:
     problems = []
     planned = planned_jobs(log_text)
-    planned.pop("all", None)  # the target rule has no output and runs inside the main process
     if not planned:
         problems.append("no 'Job stats' table in the Snakemake log")
+    # jobs Snakemake ran itself ("localrule NAME:"): the target rule `all`, any `localrules:`
+    planned.subtract(local_jobs(log_text))
+    planned = +planned
     jobs = parse_squeue(dump)
     done = Counter(j["rule"] for j in jobs if j["state"] == "COMPLETED")
     bad = [j for j in jobs if j["state"] != "COMPLETED"]

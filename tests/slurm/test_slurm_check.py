@@ -20,6 +20,9 @@ all                1
 total              6
 
 Select jobs to execute...
+[Mon Dec 14 04:30:29 2026]
+localrule all:
+    input: results/tables/upsilon.csv
 """
 
 GOOD = """12|debug|rule_homeostasis_wildcards_regular_1|COMPLETED
@@ -103,6 +106,13 @@ def test_planned_jobs_and_squeue_parsing():
 def test_check_jobs_passes_on_a_good_run():
     problems, arrays = sc.check_jobs(GOOD, LOG, "debug", ["reconstruct"])
     assert problems == [] and arrays == {"reconstruct": 3}
+
+
+def test_check_jobs_skips_local_rules():
+    log = LOG + "localrule fig_upsilon:\n    input: x\n"
+    dump = "\n".join(line for line in GOOD.splitlines() if "fig_upsilon" not in line)
+    assert sc.check_jobs(dump, log, "debug", ["reconstruct"])[0] == []
+    assert sc.check_jobs(GOOD, log, "debug", ["reconstruct"])[0] != []  # ran remotely after all
 
 
 @pytest.mark.parametrize("dump, expect", [
