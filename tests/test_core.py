@@ -287,3 +287,12 @@ def test_io_atomic_on_failure(tmp_path, small_params):
     with pytest.raises(Boom):
         io.write_run(tmp_path / "a.h5", small_params, snapshots(), {})
     assert list(tmp_path.iterdir()) == []
+
+
+def test_docs_name_every_default():
+    """docs/model.md lists every value the paper does not give."""
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "model.md").read_text()
+    missing = [r["name"] for r in parameter_table() if r["source"] == "default" and f"`{r['name']}`" not in text]
+    assert not missing, missing

@@ -12,9 +12,16 @@ Layout (format ``ecmfate-tissue/1``)::
     /timeseries/<name>  1-D datasets of equal length: t, n_cells, n_fibers, n_links, n_signals,
          energy, max_overlap, max_link_error, relax_iterations (and possibly more)
 
-A file is written to a temporary name in the target folder and renamed into place once
-complete, so an interrupted job never leaves a file that looks finished. Datasets are
-written without HDF5 timestamps, so the same run gives the same dataset bytes.
+A file is built in memory (HDF5 core driver), written to a temporary name in the target
+folder (``.<name>.<pid>@<host>.tmp``) and renamed into place once complete, so an interrupted
+job never leaves a file that looks finished; a temporary file left by a process killed in the
+milliseconds of that write is removed by the next write to the same target (or the next
+:func:`check_writable`) on the same host once its process is gone. Datasets are written without
+HDF5 timestamps, so the same run gives the same dataset bytes.
+
+Every reader raises :class:`FileFormatError` (one line naming the file) for a missing, empty,
+truncated or damaged file, another format, a newer format version, or a missing group,
+dataset or attribute.
 """
 
 from __future__ import annotations
@@ -22,9 +29,9 @@ from __future__ import annotations
 import json
 import os
 import platform
+import socket
 import subprocess
 import sys
-import tempfile
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -37,7 +44,7 @@ from .state import PHASES, Tissue
 
 __all__ = [
     "FORMAT", "FileFormatError", "Run", "write_run", "read_run", "read_params", "read_snapshot",
-    "snapshot_count", "provenance", "check_writable", "TIMESERIES_COLUMNS",
+    "snapshot_count", "provenance", "check_writable", "write_bytes_atomic", "TIMESERIES_COLUMNS",
 ]
 
 FORMAT_NAME = "ecmfate-tissue"
@@ -111,24 +118,114 @@ def provenance(seed=None, command: Iterable[str] | None = None, **extra) -> dict
 
 
 # ---------------------------------------------------------------------- write
+def _host() -> str:
+    return socket.gethostname().replace("/", "_") or "localhost"
+
+
+def _temp_name(path: Path, kind: str = "tmp") -> Path:
+    """``.<name>.<pid>@<host>.<kind>`` next to ``path``: the owner of a temporary file can be told
+    from its name, so that one left by a killed process can be removed safely later."""
+    return path.with_name(f".{path.name}.{os.getpid()}@{_host()}.{kind}")
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # e.g. EPERM: the process exists
+        return True
+    return True
+
+
+def _sweep_stale_temps(path: Path) -> list[Path]:
+    """Remove temporary files of ``path`` (see :func:`_temp_name`) whose writer, a process on this
+    host, is gone (killed -9 while writing). Files of other hosts (shared file systems) and of
+    live processes are left alone. Returns the removed paths."""
+    prefix = f".{path.name}."
+    host = _host()
+    removed = []
+    try:
+        entries = list(os.scandir(path.parent))
+    except OSError:
+        return removed
+    for entry in entries:
+        name = entry.name
+        if not name.startswith(prefix):
+            continue
+        owner, _, kind = name[len(prefix):].rpartition(".")
+        pid, _, owner_host = owner.partition("@")
+        if kind not in ("tmp", "probe") or not pid.isdigit() or owner_host != host:
+            continue
+        if int(pid) != os.getpid() and not _pid_alive(int(pid)):
+            try:
+                os.unlink(entry.path)
+                removed.append(Path(entry.path))
+            except OSError:
+                pass
+    return removed
+
+
+def _describe_os_error(exc: OSError) -> str:
+    return exc.strerror or exc.__class__.__name__
+
+
 def check_writable(path: str | os.PathLike) -> Path:
-    """Fail early (before any simulation work) when ``path`` cannot be written."""
+    """Fail early (before any simulation work) when ``path`` cannot be written: its folder
+    cannot be created (a path component is a regular file, permissions), is read-only or is not
+    a directory, or ``path`` itself is a directory. Also removes stale temporary files of
+    ``path`` left by killed writers (see :func:`write_bytes_atomic`)."""
     path = Path(path)
     folder = path.parent if str(path.parent) else Path(".")
+    for parent in [folder, *folder.parents]:
+        if parent.exists() and not parent.is_dir():
+            raise OSError(f"cannot create output folder {str(folder)!r}: {str(parent)!r} is a file, "
+                          "not a directory")
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise OSError(f"cannot create output folder {str(folder)!r}: {exc.strerror}") from None
+        raise OSError(f"cannot create output folder {str(folder)!r}: {_describe_os_error(exc)}") from None
     if not folder.is_dir():
         raise OSError(f"output folder {str(folder)!r} is not a directory")
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".probe", dir=folder)
-        os.close(fd)
-        os.unlink(tmp)
-    except OSError as exc:
-        raise OSError(f"output folder {str(folder)!r} is not writable: {exc.strerror}") from None
-    if path.exists() and path.is_dir():
+    if path.is_dir():
         raise OSError(f"output path {str(path)!r} is a directory")
+    _sweep_stale_temps(path)
+    probe = _temp_name(path, "probe")
+    try:
+        fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise OSError(f"output folder {str(folder)!r} is not writable: {_describe_os_error(exc)}") from None
+    return path
+
+
+def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically: a temporary file in the same folder
+    (``.<name>.<pid>@<host>.tmp``, fsynced) renamed into place; on any failure (disk full, ...)
+    the temporary file is removed and ``path`` is untouched. Permissions: 0666 less the umask."""
+    path = Path(path)
+    _sweep_stale_temps(path)
+    tmp = _temp_name(path)
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666)
+        try:
+            view = memoryview(data)
+            while view:
+                n = os.write(fd, view)
+                view = view[n:]
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, path)
+    except BaseException as exc:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        if isinstance(exc, OSError):
+            raise OSError(f"cannot write {str(path)!r}: {_describe_os_error(exc)}") from None
+        raise
     return path
 
 
@@ -140,40 +237,41 @@ def _write_snapshot(group, tissue: Tissue) -> None:
         group.create_dataset(key, data=arrays[attr], track_times=False)
 
 
-def write_run(path, params: Params, snapshots: Iterable[Tissue], timeseries: Mapping[str, np.ndarray] | None = None,
-              prov: Mapping | None = None) -> Path:
-    """Write a complete file atomically (temporary file in the same folder, then rename)."""
+def _hdf5_image(params: Params, snapshots: Iterable[Tissue], timeseries: Mapping[str, np.ndarray],
+                prov: Mapping | None) -> bytes:
+    """The bytes of a complete file, built in memory (nothing touches the disk)."""
     import h5py
 
     from . import __version__
 
+    # the name only labels the in-memory file; backing_store=False never writes it
+    with h5py.File(f"ecmfate-{os.getpid()}-{id(timeseries)}.h5", "w", driver="core", backing_store=False,
+                   track_order=True) as f:
+        f.attrs["format"] = FORMAT
+        f.attrs["ecmfate_version"] = __version__
+        f.attrs["params"] = params.to_json()
+        f.attrs["provenance"] = json.dumps(dict(prov or provenance()), sort_keys=True, default=str)
+        snaps = f.create_group("snapshots", track_order=True)
+        for i, tissue in enumerate(snapshots):
+            _write_snapshot(snaps.create_group(f"{i:05d}"), tissue)
+        ts = f.create_group("timeseries", track_order=True)
+        for name, values in timeseries.items():
+            ts.create_dataset(name, data=np.asarray(values), track_times=False)
+        f.flush()
+        return f.id.get_file_image()
+
+
+def write_run(path, params: Params, snapshots: Iterable[Tissue], timeseries: Mapping[str, np.ndarray] | None = None,
+              prov: Mapping | None = None) -> Path:
+    """Write a complete file atomically: built in memory, then written to a temporary file in the
+    same folder and renamed into place (:func:`write_bytes_atomic`); a failure at any point
+    leaves neither ``path`` nor a temporary file."""
     path = check_writable(path)
     timeseries = dict(timeseries or {})
     lengths = {k: len(np.asarray(v)) for k, v in timeseries.items()}
     if len(set(lengths.values())) > 1:
         raise ValueError(f"time series have unequal lengths: {lengths}")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        with h5py.File(tmp, "w", track_order=True) as f:
-            f.attrs["format"] = FORMAT
-            f.attrs["ecmfate_version"] = __version__
-            f.attrs["params"] = params.to_json()
-            f.attrs["provenance"] = json.dumps(dict(prov or provenance()), sort_keys=True, default=str)
-            snaps = f.create_group("snapshots", track_order=True)
-            for i, tissue in enumerate(snapshots):
-                _write_snapshot(snaps.create_group(f"{i:05d}"), tissue)
-            ts = f.create_group("timeseries", track_order=True)
-            for name, values in timeseries.items():
-                ts.create_dataset(name, data=np.asarray(values), track_times=False)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-    return path
+    return write_bytes_atomic(path, _hdf5_image(params, snapshots, timeseries, prov))
 
 
 # ----------------------------------------------------------------------- read
