@@ -1,7 +1,13 @@
 """Command-line interface: ``ecmfate <command> ...``.
 
 Every command takes ``--set NAME=VALUE`` (repeatable) to override a parameter. Errors are
-reported as one line on stderr with a non-zero exit status.
+reported as one line on stderr with a non-zero exit status (docs/reliability.md):
+
+* 2: bad input (parameters, files, output folder, config), checked before any simulation work;
+* 3: a numerical failure (constraints not met, NaN/inf energy), naming the simulated time;
+* 130: interrupted.
+
+No output file is written unless the command succeeded (files appear atomically).
 """
 
 from __future__ import annotations
@@ -45,6 +51,20 @@ def _add_common(p: argparse.ArgumentParser, output=True, seed=False):
         p.add_argument("--seed", type=int, required=True, help="root random seed (non-negative integer)")
 
 
+def _check_steps(params, duration_name: str) -> None:
+    """Refuse a phase that would run no time step (``dt`` longer than the phase)."""
+    duration = getattr(params, duration_name)
+    if duration > 0 and int(round(duration / params.dt)) < 1:
+        raise CLIError(f"dt = {params.dt:g} is longer than {duration_name} = {duration:g}: no time step would run")
+
+
+def _numerical(label: str, t: float, exc: Exception):
+    """A RelaxError outside the protocols' time loop, as a SimulationError naming the time."""
+    from .protocols import SimulationError
+
+    return SimulationError(f"{label} failed at t = {t:.4f} t_ref: {exc}")
+
+
 def _cmd_init(args):
     from . import io, protocols
 
@@ -61,7 +81,10 @@ def _cmd_relax(args):
     tissue, file_params = io.read_snapshot(args.input, -1)
     params = _params(file_params, args.set)
     io.check_writable(args.output)
-    relaxed, info = mechanics.relax(tissue, params)
+    try:
+        relaxed, info = mechanics.relax(tissue, params)
+    except mechanics.RelaxError as exc:
+        raise _numerical("relax", tissue.t, exc) from None
     io.write_run(args.output, params, [relaxed], protocols.timeseries_of([relaxed], params, relax_infos=[info]),
                  io.provenance(seed=None, source=str(args.input)))
 
@@ -87,10 +110,15 @@ def _cmd_info(args):
 
 def _cmd_homeostasis(args):
     from . import io, protocols
+    from .mechanics import RelaxError
 
     params = _params(sets=args.set, chi_l=args.chi_l, nu_d=args.nu_d)
+    _check_steps(params, "t_homeostasis")
     io.check_writable(args.output)
-    run = protocols.homeostasis(params, args.seed, progress=True)
+    try:
+        run = protocols.homeostasis(params, args.seed, progress=True)
+    except RelaxError as exc:  # the relaxation of the initial network, before the time loop
+        raise _numerical("homeostasis (relaxation of the initial network)", 0.0, exc) from None
     io.write_run(args.output, params, run.snapshots, run.timeseries, io.provenance(seed=args.seed))
 
 
@@ -111,6 +139,7 @@ def _cmd_reconstruct(args):
     tissue, file_params = io.read_snapshot(args.input, -1)
     pre, _ = io.read_snapshot(args.input, 0)
     params = _params(file_params, args.set, nu_f=args.nu_f, P_f=args.P_f, nu_D=args.nu_D)
+    _check_steps(params, "t_reconstruction")
     io.check_writable(args.output)
     run = protocols.reconstruct(pre, tissue, params, args.seed, progress=True)
     io.write_run(args.output, params, run.snapshots, run.timeseries,
@@ -124,11 +153,9 @@ def _cmd_quantify(args):
     if not run.snapshots:
         raise CLIError(f"{args.input}: the file holds no snapshots")
     params = _params(run.params, args.set)
+    io.check_writable(args.output)
     table = quantifiers.quantify_snapshots(run.snapshots, params)
-    args.output.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.output.with_name(f".{args.output.name}.tmp")
-    table.to_csv(tmp, index=False, na_rep="")
-    tmp.replace(args.output)
+    io.write_bytes_atomic(args.output, table.to_csv(index=False, na_rep="").encode())
 
 
 def _cmd_warmup(args):
@@ -145,6 +172,21 @@ def _cmd_warmup(args):
     rec = protocols.reconstruct(pre, injured, params, 0)
     quantifiers.quantify_snapshots(rec.snapshots, params)
     print(f"ecmfate warmup: numba kernels compiled and cached in {time.perf_counter() - t0:.1f} s")
+
+
+def _cmd_check_config(args):
+    """Check workflow config files the way the workflow will (merged in order, later files
+    win; lists are replaced whole), naming file and line for YAML errors and misplaced keys."""
+    from . import config
+
+    files = args.files or [Path("config/config.yaml")]
+    merged = config.load_config_files(files)
+    schema = config.find_schema(args.schema)
+    try:
+        config.check_config(merged, schema)
+    except config.ConfigError as exc:
+        raise config.ConfigError(config.locate(exc, files)) from None
+    print(f"ecmfate check-config: {', '.join(map(str, files))}: ok")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -197,18 +239,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True, type=Path, help="output CSV file")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="override a parameter")
     p.set_defaults(func=_cmd_quantify)
+
+    p = sub.add_parser("check-config", help="check workflow config files (file and line for every problem)")
+    p.add_argument("files", nargs="*", type=Path,
+                   help="config files in --configfile order (default: config/config.yaml)")
+    p.add_argument("--schema", type=Path, default=None,
+                   help="JSON schema (default: workflow/schemas/config.schema.yaml of this checkout)")
+    p.set_defaults(func=_cmd_check_config, set=[])
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from .config import ConfigError
     from .io import FileFormatError
     from .params import ParameterError
 
     try:
         args.func(args)
-    except (CLIError, ParameterError, FileFormatError, OSError, ValueError) as exc:
+    except (CLIError, ParameterError, FileFormatError, ConfigError, OSError, ValueError) as exc:
         print(f"ecmfate {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except RuntimeError as exc:  # RelaxError and other numerical failures

@@ -275,6 +275,23 @@ def write_run(path, params: Params, snapshots: Iterable[Tissue], timeseries: Map
 
 
 # ----------------------------------------------------------------------- read
+#: what h5py and the array constructors raise on damaged content (truncated data, a group where a
+#: dataset should be, wrong shapes or types); readers turn them into one-line FileFormatErrors
+_DAMAGE = (OSError, KeyError, TypeError, ValueError, AttributeError, RuntimeError, IndexError)
+
+
+def _short(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return text[0] if text and text[0] else exc.__class__.__name__
+
+
+def _text_attr(obj, name, default=None):
+    v = obj.attrs.get(name, default)
+    if isinstance(v, bytes):
+        v = v.decode("utf-8", "replace")
+    return v
+
+
 def _open(path):
     import h5py
 
@@ -283,16 +300,18 @@ def _open(path):
         raise FileFormatError(f"{path}: no such file")
     if path.is_dir():
         raise FileFormatError(f"{path}: is a directory, not an ecmfate file")
-    if path.stat().st_size == 0:
+    try:
+        size = path.stat().st_size
+    except OSError as exc:
+        raise FileFormatError(f"{path}: cannot read ({_describe_os_error(exc)})") from None
+    if size == 0:
         raise FileFormatError(f"{path}: empty file")
     try:
         f = h5py.File(path, "r")
     except OSError:
         raise FileFormatError(f"{path}: not a readable HDF5 file (truncated, or another format)") from None
     try:
-        fmt = f.attrs.get("format")
-        if isinstance(fmt, bytes):
-            fmt = fmt.decode()
+        fmt = _text_attr(f, "format")
         if fmt is None:
             raise FileFormatError(f"{path}: not an ecmfate file (no 'format' attribute)")
         name, _, ver = str(fmt).partition("/")
@@ -306,6 +325,14 @@ def _open(path):
         for grp in ("snapshots", "timeseries"):
             if grp not in f:
                 raise FileFormatError(f"{path}: missing group '/{grp}'")
+            if not isinstance(f[grp], h5py.Group):
+                raise FileFormatError(f"{path}: '/{grp}' is not a group")
+    except FileFormatError:
+        f.close()
+        raise
+    except _DAMAGE as exc:
+        f.close()
+        raise FileFormatError(f"{path}: damaged HDF5 file: {_short(exc)}") from None
     except BaseException:
         f.close()
         raise
@@ -313,49 +340,70 @@ def _open(path):
 
 
 def _params_from(f, path) -> Params:
-    raw = f.attrs.get("params")
+    raw = _text_attr(f, "params")
     if raw is None:
         raise FileFormatError(f"{path}: missing attribute 'params'")
     try:
-        return Params.from_json(raw if isinstance(raw, str) else raw.decode())
+        return Params.from_json(str(raw))
     except ParameterError as exc:
         raise FileFormatError(f"{path}: {exc}") from None
 
 
 def _read_snapshot(group, name, box_length, path) -> Tissue:
+    import h5py
+
+    if not isinstance(group, h5py.Group):
+        raise FileFormatError(f"{path}: snapshot {name} is not a group")
     kw = {}
     for key, (attr, _) in _SNAPSHOT_LAYOUT.items():
         if key not in group:
             if key in _OPTIONAL:
                 continue
             raise FileFormatError(f"{path}: snapshot {name} lacks dataset '{key}'")
+        if not isinstance(group[key], h5py.Dataset):
+            raise FileFormatError(f"{path}: snapshot {name}: '{key}' is not a dataset")
         kw[attr] = group[key][()]
-    phase = group.attrs.get("phase", "")
-    if isinstance(phase, bytes):
-        phase = phase.decode()
+    phase = _text_attr(group, "phase", "")
     if phase not in PHASES:
         raise FileFormatError(f"{path}: snapshot {name} has unknown phase {phase!r}")
     if "t" not in group.attrs:
         raise FileFormatError(f"{path}: snapshot {name} lacks attribute 't'")
     try:
         return Tissue(box_length=box_length, t=float(group.attrs["t"]), phase=phase, **kw)
-    except ValueError as exc:
-        raise FileFormatError(f"{path}: snapshot {name} is inconsistent: {exc}") from None
+    except (ValueError, TypeError) as exc:
+        raise FileFormatError(f"{path}: snapshot {name} is inconsistent: {_short(exc)}") from None
+
+
+def _reading(path):
+    """Context manager: an open, checked file; damage found while reading becomes a FileFormatError."""
+    from contextlib import contextmanager
+
+    @contextmanager
+    def cm():
+        with _open(path) as f:
+            try:
+                yield f
+            except FileFormatError:
+                raise
+            except _DAMAGE as exc:
+                raise FileFormatError(f"{path}: damaged HDF5 file: {_short(exc)}") from None
+
+    return cm()
 
 
 def read_params(path) -> Params:
-    with _open(path) as f:
+    with _reading(path) as f:
         return _params_from(f, path)
 
 
 def snapshot_count(path) -> int:
-    with _open(path) as f:
+    with _reading(path) as f:
         return len(f["snapshots"])
 
 
 def read_snapshot(path, index: int = -1) -> tuple[Tissue, Params]:
     """One snapshot (default: the last) and the file's parameters."""
-    with _open(path) as f:
+    with _reading(path) as f:
         params = _params_from(f, path)
         names = sorted(f["snapshots"])
         if not names:
@@ -364,27 +412,29 @@ def read_snapshot(path, index: int = -1) -> tuple[Tissue, Params]:
             name = names[index]
         except IndexError:
             raise FileFormatError(f"{path}: no snapshot {index} (the file has {len(names)})") from None
-        try:
-            return _read_snapshot(f["snapshots"][name], name, params.box_length, path), params
-        except (OSError, KeyError) as exc:
-            raise FileFormatError(f"{path}: snapshot {name} is unreadable: {exc}") from None
+        return _read_snapshot(f["snapshots"][name], name, params.box_length, path), params
 
 
 def read_run(path) -> Run:
     """Read a whole file (all snapshots and time series)."""
-    with _open(path) as f:
+    import h5py
+
+    with _reading(path) as f:
         params = _params_from(f, path)
+        snaps = [_read_snapshot(f["snapshots"][n], n, params.box_length, path) for n in sorted(f["snapshots"])]
+        ts = {}
+        for name in f["timeseries"]:
+            obj = f["timeseries"][name]
+            if not isinstance(obj, h5py.Dataset) or obj.ndim != 1:
+                raise FileFormatError(f"{path}: time series '{name}' is not a 1-D dataset")
+            ts[name] = obj[()]
         try:
-            snaps = [_read_snapshot(f["snapshots"][n], n, params.box_length, path) for n in sorted(f["snapshots"])]
-            ts = {name: f["timeseries"][name][()] for name in f["timeseries"]}
-        except (OSError, KeyError) as exc:
-            raise FileFormatError(f"{path}: unreadable content: {exc}") from None
-        try:
-            prov = json.loads(f.attrs.get("provenance", "{}"))
+            prov = json.loads(_text_attr(f, "provenance", "{}"))
         except (TypeError, json.JSONDecodeError):
             prov = {}
-        version = f.attrs.get("ecmfate_version", "")
-        version = version.decode() if isinstance(version, bytes) else str(version)
+        if not isinstance(prov, dict):
+            prov = {}
+        version = str(_text_attr(f, "ecmfate_version", ""))
     lengths = {len(v) for v in ts.values()}
     if len(lengths) > 1:
         raise FileFormatError(f"{path}: time series have unequal lengths")

@@ -8,14 +8,26 @@ from pathlib import Path
 from snakemake.utils import validate
 
 import ecmfate
-from ecmfate.config import ConfigError, check_config, fmt
+from ecmfate.config import ConfigError, check_config, fmt, locate
 from ecmfate.params import Params
+
+
+def _config_files():
+    """Config files in precedence order (later wins): the Snakefile's `configfile:`, then the
+    --configfile files in command-line order; shown relative to the working directory."""
+    cli = [Path(f) for f in workflow.overwrite_configfiles or []]
+    ordered = [Path(f) for f in workflow.configfiles if Path(f) not in cli] + cli
+    return [Path(f).resolve().relative_to(Path.cwd()) if Path(f).resolve().is_relative_to(Path.cwd()) else f
+            for f in ordered]
+
 
 try:
     check_config(config, Path(workflow.basedir) / "workflow" / "schemas" / "config.schema.yaml")
 except ConfigError as _exc:
-    # one line naming the key, no traceback; nothing has been scheduled yet
-    print(f"ecmfate: invalid config: {_exc}", file=sys.stderr)
+    # one line naming the key (and the file and line that set it), no traceback; nothing has
+    # been scheduled yet. YAML syntax errors and missing --configfile files are caught by
+    # Snakemake before this code runs (docs/reliability.md; `ecmfate check-config` names them).
+    print(f"ecmfate: invalid config: {locate(_exc, _config_files())}", file=sys.stderr)
     sys.exit(1)
 validate(config, "../schemas/config.schema.yaml")  # also fills the schema's defaults
 
