@@ -94,12 +94,15 @@ def test_rerun_new_grid_point_runs_only_new_simulations(smoke_run):
 def test_rerun_plot_edit_reruns_only_figures(smoke_run):
     work, _, _ = smoke_run
     module = work / "src/ecmfate/plotting/upsilon.py"
-    old = module.stat().st_mtime
+    text, old = module.read_text(), module.stat().st_mtime
+    # a real edit: Snakemake ignores a newer mtime when the content checksum is unchanged
+    module.write_text(text + "\n# an edit of the plotting module\n")
     now = time.time() + 10  # newer than every output (copy2 kept the source's old mtime)
     os.utime(module, (now, now))
     try:
         jobs = planned_jobs(work, *SMOKE)
     finally:
+        module.write_text(text)
         os.utime(module, (old, old))
     assert set(jobs) == {"fig_upsilon", "fig_phase_upsilon"}, jobs
 

@@ -63,7 +63,7 @@ def copy_numba_cache(src_work: Path, dest_work: Path) -> None:
 
 
 def planned_jobs(workdir, *args) -> dict[str, int]:
-    """Rule -> job count of a dry run."""
+    """Rule -> job count of a dry run (the `all` target rule left out)."""
     out = snakemake(workdir, "-n", "--cores", "2", *args).stdout
     counts = {}
     m = re.search(r"Job stats:\n(.*?)\n\n", out, re.S)
@@ -71,7 +71,7 @@ def planned_jobs(workdir, *args) -> dict[str, int]:
         return counts
     for line in m.group(1).splitlines():
         parts = line.split()
-        if len(parts) == 2 and parts[1].isdigit() and parts[0] != "total":
+        if len(parts) == 2 and parts[1].isdigit() and parts[0] not in ("total", "all"):
             counts[parts[0]] = int(parts[1])
     return counts
 
