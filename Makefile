@@ -8,7 +8,7 @@ CORES  ?= 2
 export NUMBA_CACHE_DIR ?= $(CURDIR)/.numba_cache
 export MPLBACKEND = Agg
 
-.PHONY: venv figures test test-fast bench lint clean
+.PHONY: venv figures test test-fast test-slurm bench lint clean
 
 $(BIN)/ecmfate: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -27,6 +27,11 @@ test: venv
 
 test-fast: venv
 	$(BIN)/python -m pytest -q -m "not slow"
+
+# End-to-end: the smoke workflow on a private single-node Slurm through profiles/slurm, compared
+# with a local run (root on Debian 12; installs slurm-wlm/munge if missing; ~8 min on 2 cores).
+test-slurm: venv
+	VENV=$(VENV) bash tests/slurm/run_slurm_test.sh
 
 bench: venv
 	$(BIN)/python benchmarks/bench_mechanics.py

@@ -297,8 +297,8 @@ run_workflow slurm "$T/bin:" --profile profiles/slurm "${SMOKE[@]}" --slurm-no-a
 
 # ---------------------------------------------------------------------------- checks
 squeue --states=all -h -o '%i|%P|%k|%T' > "$T/jobs.txt"
-"$BIN/python" "$ROOT/tests/slurm/slurm_check.py" jobs "$T/jobs.txt" "$T/slurm.log" "$PARTITION" "${ARRAY_RULES[@]}" ||
+"$BIN/python" "$T/src/tests/slurm/slurm_check.py" jobs "$T/jobs.txt" "$T/slurm.log" "$PARTITION" "${ARRAY_RULES[@]}" ||
     fail "Slurm job check"
-"$BIN/python" "$ROOT/tests/slurm/slurm_check.py" outputs "$T/local" "$T/slurm" ||
+"$BIN/python" "$T/src/tests/slurm/slurm_check.py" outputs "$T/local" "$T/slurm" ||
     fail "the Slurm run's outputs differ from the local run's"
 say "PASSED in $(($(date +%s) - START)) s (local $SECONDS_LOCAL s, slurm $SECONDS_SLURM s)"

@@ -1,4 +1,4 @@
-"""Checks for tests/slurm/run_slurm_test.sh (not collected by pytest: no test_ prefix).
+"""Checks for tests/slurm/run_slurm_test.sh (unit-tested by test_slurm_check.py).
 
     python tests/slurm/slurm_check.py outputs REF OTHER
         every expected smoke output exists in both working copies, both copies hold the same
@@ -8,16 +8,16 @@
         timestamps).
     python tests/slurm/slurm_check.py jobs SQUEUE_DUMP SNAKEMAKE_LOG PARTITION ARRAY_RULE...
         every job Snakemake planned ("Job stats" of its log, less the jobs it ran itself:
-        "localrule NAME:", i.e. the target rule `all` and any `localrules:`) ran as a Slurm job on PARTITION and COMPLETED, nothing failed, and the jobs of
-        each ARRAY_RULE ran as array tasks. SQUEUE_DUMP is
-        `squeue --states=all -h -o '%i|%P|%k|%T'` after the run (MinJobAge keeps the jobs).
+        "localrule NAME:", i.e. the target rule `all` and any `localrules:`) ran as a Slurm
+        job on PARTITION and COMPLETED, nothing failed, and the jobs of each ARRAY_RULE ran
+        as array tasks. SQUEUE_DUMP is `squeue --states=all -h -o '%i|%P|%k|%T'` after the
+        run (MinJobAge keeps finished jobs in squeue).
 
 Exit status 0 when everything matches, 1 (with one line per problem) otherwise.
 """
 
 from __future__ import annotations
 
-import importlib.util
 import re
 import sys
 from collections import Counter
@@ -33,11 +33,18 @@ EXISTENCE_ONLY = {".png", ".pdf", ".mp4", ".md", ".done"}
 
 
 def expected_outputs(workdir: Path) -> list[str]:
-    """The smoke workflow's targets, as listed by tests/test_workflow.py (one source of truth)."""
-    spec = importlib.util.spec_from_file_location("_ecmfate_test_workflow", ROOT / "tests" / "test_workflow.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod.expected_outputs(workdir)
+    """The smoke workflow's targets, from the workflow test suite's list (one source of truth):
+    tests/workflow_helpers.py, or tests/test_workflow.py where that module does not exist."""
+    tests = str(ROOT / "tests")
+    if tests not in sys.path:
+        sys.path.insert(0, tests)
+    try:
+        import workflow_helpers as helpers
+    except ModuleNotFoundError as exc:
+        if exc.name != "workflow_helpers":
+            raise
+        import test_workflow as helpers
+    return list(helpers.expected_outputs(workdir))
 
 
 def _attrs(obj) -> dict:
