@@ -15,6 +15,18 @@ include: "workflow/rules/figures.smk"
 report: "workflow/report/workflow.rst"
 
 
+# cheap rules stay on the submitting machine under a cluster executor
+localrules:
+    all,
+    table1,
+    upsilon_table,
+    fig_appendix,
+    fig_model,
+    fig_snapshots,
+    fig_upsilon,
+    fig_phase_upsilon,
+
+
 rule all:
     input:
         all_quantifiers(),

@@ -2,14 +2,12 @@
 data): figA1_potential (repulsion potential), figA2_pic (PIC weights), figA3_psi (psi).
 Thin wrapper of :mod:`ecmfate.plotting.appendix`."""
 
-import traceback
-from contextlib import redirect_stderr, redirect_stdout
 
 import numba
 
 from ecmfate.params import Params
 from ecmfate.plotting.appendix import pic_figure, potential_figure, psi_figure
-from ecmfate.plotting.style import save
+from ecmfate.plotting.style import run_logged, save_pdf_png
 
 smk = snakemake  # noqa: F821 (injected by Snakemake)
 
@@ -27,14 +25,8 @@ def main():
         raise ValueError(f"unknown appendix figure {name!r}; expected one of {sorted(FIGURES)}")
     params = Params.from_dict(dict(smk.params.model))
     fig = FIGURES[name](params)
-    save(fig, smk.output.pdf, formats=("pdf",))
-    save(fig, smk.output.png, formats=("png",))
+    save_pdf_png(fig, smk.output.pdf, smk.output.png)
     print(f"{name} written")
 
 
-with open(smk.log[0], "w") as log, redirect_stdout(log), redirect_stderr(log):
-    try:
-        main()
-    except Exception:
-        traceback.print_exc()
-        raise
+run_logged(main, smk.log[0])

@@ -2,12 +2,10 @@
 per tissue and nu_D*, each cell read as regeneration / unstructured / scar. Thin wrapper of
 :func:`ecmfate.plotting.upsilon.phase_map`."""
 
-import traceback
-from contextlib import redirect_stderr, redirect_stdout
 
 import pandas as pd
 
-from ecmfate.plotting.style import save
+from ecmfate.plotting.style import run_logged, save_pdf_png
 from ecmfate.plotting.upsilon import outcome_table, phase_map
 
 smk = snakemake  # noqa: F821 (injected by Snakemake)
@@ -17,15 +15,9 @@ def main():
     table = pd.read_csv(smk.input.table)
     region = smk.params.region
     fig = phase_map(table, region=region)
-    save(fig, smk.output.pdf, formats=("pdf",))
-    save(fig, smk.output.png, formats=("png",))
+    save_pdf_png(fig, smk.output.pdf, smk.output.png)
     counts = outcome_table(table, region=region)["outcome"].value_counts().to_dict()
     print(f"phase map ({region}): {counts}")
 
 
-with open(smk.log[0], "w") as log, redirect_stdout(log), redirect_stderr(log):
-    try:
-        main()
-    except Exception:
-        traceback.print_exc()
-        raise
+run_logged(main, smk.log[0])

@@ -3,12 +3,10 @@ reconstruction each at the chosen times after the injury. Thin wrapper of
 :func:`ecmfate.plotting.snapshots.snapshot_figure`."""
 
 import math
-import traceback
-from contextlib import redirect_stderr, redirect_stdout
 
 from ecmfate.io import read_run
 from ecmfate.plotting.snapshots import pre_injury, row_label, snapshot_figure
-from ecmfate.plotting.style import fmt_number, save
+from ecmfate.plotting.style import fmt_number, run_logged, save_pdf_png
 
 smk = snakemake  # noqa: F821 (injected by Snakemake)
 
@@ -26,14 +24,8 @@ def main():
     labels = [row_label(i, nu_f, P_f) for i, (nu_f, P_f) in enumerate(spec["rows"])]
     title = rf"({spec['tissue']}, $\nu_D^*={fmt_number(spec['nu_D'])}$, seed {spec['seed']})"
     fig = snapshot_figure(pre_injury(rows[0]), rows, list(smk.params.times), params, labels=labels, title=title)
-    save(fig, smk.output.pdf, formats=("pdf",))
-    save(fig, smk.output.png, formats=("png",))
+    save_pdf_png(fig, smk.output.pdf, smk.output.png)
     print(f"{smk.wildcards.snapfig}: rows {spec['rows']} at t_inj + {list(smk.params.times)} t_ref")
 
 
-with open(smk.log[0], "w") as log, redirect_stdout(log), redirect_stderr(log):
-    try:
-        main()
-    except Exception:
-        traceback.print_exc()
-        raise
+run_logged(main, smk.log[0])

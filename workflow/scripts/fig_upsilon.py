@@ -2,10 +2,8 @@
 seeds) for one tissue, or one panel per tissue (Fig. 8). Thin wrapper of
 :func:`ecmfate.tables.upsilon_table` and :mod:`ecmfate.plotting.upsilon`."""
 
-import traceback
-from contextlib import redirect_stderr, redirect_stdout
 
-from ecmfate.plotting.style import fmt_number, save
+from ecmfate.plotting.style import fmt_number, run_logged, save_pdf_png
 from ecmfate.plotting.upsilon import upsilon_panels, upsilon_vs_Pf
 from ecmfate.tables import upsilon_table
 
@@ -31,14 +29,8 @@ def main():
         panels = {f"({chr(65 + i)}) {tissue_text(n, tissues)}": table[table["tissue"] == n]
                   for i, n in enumerate(names)}
         fig = upsilon_panels(panels, suptitle=f"{nu_D} ({region})")
-    save(fig, smk.output.pdf, formats=("pdf",))
-    save(fig, smk.output.png, formats=("png",))
+    save_pdf_png(fig, smk.output.pdf, smk.output.png)
     print(f"{smk.wildcards.upsfig}: {len(table)} runs of {names}, region {region}")
 
 
-with open(smk.log[0], "w") as log, redirect_stdout(log), redirect_stderr(log):
-    try:
-        main()
-    except Exception:
-        traceback.print_exc()
-        raise
+run_logged(main, smk.log[0])

@@ -2,10 +2,9 @@
 model overrides applied), as CSV and Markdown with the grid values. Thin wrapper of
 :func:`ecmfate.tables.table1`."""
 
-import traceback
-from contextlib import redirect_stderr, redirect_stdout
 
 from ecmfate.params import Params
+from ecmfate.plotting.style import run_logged
 from ecmfate.tables import SOURCE_LABELS, table1, table1_markdown, write_csv_atomic, write_text_atomic
 
 smk = snakemake  # noqa: F821 (injected by Snakemake)
@@ -22,9 +21,4 @@ def main():
     print(f"Table 1: {len(df)} rows, {n_def} defaults not in the paper -> {smk.output.csv}, {smk.output.md}")
 
 
-with open(smk.log[0], "w") as log, redirect_stdout(log), redirect_stderr(log):
-    try:
-        main()
-    except Exception:
-        traceback.print_exc()
-        raise
+run_logged(main, smk.log[0])

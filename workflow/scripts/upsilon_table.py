@@ -2,10 +2,9 @@
 quantifiers, Upsilon) from every quantifier CSV of the grid. Thin wrapper of
 :func:`ecmfate.tables.upsilon_table`."""
 
-import traceback
-from contextlib import redirect_stderr, redirect_stdout
 from pathlib import Path
 
+from ecmfate.plotting.style import run_logged
 from ecmfate.tables import upsilon_table, write_csv_atomic
 
 smk = snakemake  # noqa: F821 (injected by Snakemake)
@@ -27,9 +26,4 @@ def main():
         print(f"warning: {missing} row(s) without Upsilon (no cells before the injury in the region)")
 
 
-with open(smk.log[0], "w") as log, redirect_stdout(log), redirect_stderr(log):
-    try:
-        main()
-    except Exception:
-        traceback.print_exc()
-        raise
+run_logged(main, smk.log[0])

@@ -1,11 +1,10 @@
 """Rule video: supplementary videos S1-S4 (tissue before the injury, the reconstruction with
 the wound dashed, Upsilon(t)). Thin wrapper of :func:`ecmfate.plotting.video.render_video`."""
 
-import traceback
-from contextlib import redirect_stderr, redirect_stdout
 
 from ecmfate.io import read_run
 from ecmfate.plotting.snapshots import pre_injury
+from ecmfate.plotting.style import run_logged
 from ecmfate.plotting.video import render_video
 from ecmfate.tables import read_quantifiers, upsilon_series
 
@@ -23,9 +22,4 @@ def main():
     print(f"video {smk.wildcards.video}: {len(frames)} frames at {smk.params.fps} fps -> {smk.output[0]}")
 
 
-with open(smk.log[0], "w") as log, redirect_stdout(log), redirect_stderr(log):
-    try:
-        main()
-    except Exception:
-        traceback.print_exc()
-        raise
+run_logged(main, smk.log[0])

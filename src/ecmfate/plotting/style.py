@@ -115,3 +115,23 @@ def save(fig, stem, formats: Sequence[str] = ("pdf", "png"), dpi: float | None =
             fig.savefig(tmp, format=ext, dpi=dpi, metadata=meta)
         written.append(target)
     return written
+
+
+def save_pdf_png(fig, pdf, png) -> None:
+    """Write one figure to the two paths a figure rule declares (PDF and PNG)."""
+    save(fig, pdf, formats=("pdf",))
+    save(fig, png, formats=("png",))
+
+
+def run_logged(main, log_path) -> None:
+    """Run a workflow script's ``main()`` with stdout and stderr going to the rule's log; a
+    failure is logged with its traceback and re-raised (so Snakemake marks the job failed)."""
+    import traceback
+    from contextlib import redirect_stderr, redirect_stdout
+
+    with open(log_path, "w") as log, redirect_stdout(log), redirect_stderr(log):
+        try:
+            main()
+        except Exception:
+            traceback.print_exc()
+            raise
