@@ -724,7 +724,8 @@ def kill_drill(smoke_run, tmp_path_factory):
     work = clean_copy(tmp_path_factory.mktemp("killed"))
     copy_numba_cache(ref, work)
     t0 = time.monotonic()
-    records = [_run_and_kill(work, "simulation", 1.0), _run_and_kill(work, "aggregation", 0.0),
+    # a smoke reconstruction job lives ~1-3 s (start-up included) on an idle machine: kill it 0.2 s in
+    records = [_run_and_kill(work, "simulation", 0.2), _run_and_kill(work, "aggregation", 0.0),
                _run_and_kill(work, "figure", 0.3)]
     snakemake(work, "--unlock", *SMOKE)
     final = snakemake(work, "--cores", "2", *SMOKE, check=False)

@@ -69,6 +69,18 @@ def test_smoke_workflow_produces_every_output(smoke_run):
 
 
 @pytest.mark.slow
+def test_smoke_report(smoke_run):
+    """`snakemake --report` builds the HTML report with every figure and caption."""
+    work, _, _ = smoke_run
+    snakemake(work, "--cores", "2", *SMOKE, "--report", "results/report.html")
+    html = (work / "results/report.html").read_text(errors="replace")
+    assert len(html) > 100_000
+    for name in ("fig1_model", "fig3_regular", "fig5_upsilon_regular", "fig8_upsilon_nuD1", "figA3_psi",
+                 "phase_upsilon", "table1_parameters", "S1.mp4"):
+        assert name in html, name
+
+
+@pytest.mark.slow
 def test_rerun_nothing_to_do(smoke_run):
     work, _, _ = smoke_run
     assert planned_jobs(work, *SMOKE) == {}
