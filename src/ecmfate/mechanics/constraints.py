@@ -1,0 +1,631 @@
+"""The constraints (paper eqs. Phi, P) and their projections: cells do not overlap,
+|X_i - X_j| >= R_i + R_j, and every link keeps its attachment point,
+Psi_km = Y_k + ell_km omega_k - Y_m - ell_mk omega_m = 0. Gauss-Seidel (SHAKE) sweeps, a
+Newton-PCG link projection, the tangent-space projection of the gradient, and their NumPy twins."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from ..neighbours import pairs_within
+from ..params import Params
+from ..state import Tissue, minimal_image, wrap_positions
+from .neighbour_lists import NeighbourLists, _rebuild, update_neighbour_lists
+
+
+@njit(cache=True)
+def _cell_overlaps(X, R, cc, L):
+    """max over the listed pairs of (R_i + R_j - |X_i - X_j|)^+ / (R_i + R_j)."""
+    worst = 0.0
+    for p in range(cc.shape[0]):
+        i = cc[p, 0]
+        j = cc[p, 1]
+        dx = X[j, 0] - X[i, 0]
+        dy = X[j, 1] - X[i, 1]
+        dx -= L * math.floor(dx / L + 0.5)
+        dy -= L * math.floor(dy / L + 0.5)
+        s = R[i] + R[j]
+        if s <= 0.0:
+            continue
+        ov = (s - math.sqrt(dx * dx + dy * dy)) / s
+        if ov > worst:
+            worst = ov
+    return worst
+
+
+@njit(cache=True)
+def _project_cells_kernel(X, R, cc, L, tol, max_sweeps):
+    """Nonlinear Gauss-Seidel on Phi_ij <= 0: each overlapping pair is pushed apart symmetrically
+    (equal mobilities) along X_j - X_i until it touches. Sweeps until the relative overlap
+    <= tol. Returns (sweeps, final relative overlap)."""
+    sweeps = 0
+    worst = _cell_overlaps(X, R, cc, L)
+    while worst > tol and sweeps < max_sweeps:
+        sweeps += 1
+        for p in range(cc.shape[0]):
+            i = cc[p, 0]
+            j = cc[p, 1]
+            dx = X[j, 0] - X[i, 0]
+            dy = X[j, 1] - X[i, 1]
+            dx -= L * math.floor(dx / L + 0.5)
+            dy -= L * math.floor(dy / L + 0.5)
+            s = R[i] + R[j]
+            dist = math.sqrt(dx * dx + dy * dy)
+            ov = s - dist
+            if ov <= 0.0:
+                continue
+            if dist > 0.0:
+                nx = dx / dist
+                ny = dy / dist
+            else:  # coincident centres: a deterministic direction
+                nx = 1.0
+                ny = 0.0
+            h = 0.5 * ov
+            X[i, 0] -= h * nx
+            X[i, 1] -= h * ny
+            X[j, 0] += h * nx
+            X[j, 1] += h * ny
+        worst = _cell_overlaps(X, R, cc, L)
+    return sweeps, worst
+
+
+@njit(cache=True)
+def _link_errors_max(Y, theta, links, ell, L):
+    worst = 0.0
+    for p in range(links.shape[0]):
+        k = links[p, 0]
+        m = links[p, 1]
+        dx = Y[k, 0] - Y[m, 0]
+        dy = Y[k, 1] - Y[m, 1]
+        dx -= L * math.floor(dx / L + 0.5)
+        dy -= L * math.floor(dy / L + 0.5)
+        px = dx + ell[p, 0] * math.cos(theta[k]) - ell[p, 1] * math.cos(theta[m])
+        py = dy + ell[p, 0] * math.sin(theta[k]) - ell[p, 1] * math.sin(theta[m])
+        e = math.sqrt(px * px + py * py)
+        if e > worst:
+            worst = e
+    return worst
+
+
+@njit(cache=True)
+def _link_error(Y, theta, links, ell, L, c):
+    k = links[c, 0]
+    m = links[c, 1]
+    dx = Y[k, 0] - Y[m, 0]
+    dy = Y[k, 1] - Y[m, 1]
+    dx -= L * math.floor(dx / L + 0.5)
+    dy -= L * math.floor(dy / L + 0.5)
+    px = dx + ell[c, 0] * math.cos(theta[k]) - ell[c, 1] * math.cos(theta[m])
+    py = dy + ell[c, 0] * math.sin(theta[k]) - ell[c, 1] * math.sin(theta[m])
+    return px, py
+
+
+@njit(cache=True)
+def _project_links_gs(Y, theta, links, ell, L, w_th, tol, max_sweeps, starts):
+    """Nonlinear Gauss-Seidel (SHAKE) on Psi_km = 0, cluster by cluster (links grouped by the
+    connected components of the link graph, ``starts`` from :func:`_link_clusters`). With
+    q = (Y_k, theta_k, Y_m, theta_m), J = dPsi/dq = [I, ell_km omega_k_perp, -I, -ell_mk omega_m_perp]
+    and mobility weights M = diag(1, 1, w_th, 1, 1, w_th), each link in turn is corrected by
+    dq = -M J^T (J M J^T)^-1 Psi; a cluster is swept until its max |Psi| <= tol (at most
+    max_sweeps times). Returns (total sweeps, max |Psi|)."""
+    total = 0
+    worst_all = 0.0
+    tol2 = tol * tol
+    for q in range(starts.shape[0] - 1):
+        a0 = starts[q]
+        e0 = starts[q + 1]
+        sweeps = 0
+        while True:
+            worst = 0.0
+            for c in range(a0, e0):
+                px, py = _link_error(Y, theta, links, ell, L, c)
+                worst = max(worst, px * px + py * py)
+            if worst <= tol2 or sweeps >= max_sweeps:
+                break
+            sweeps += 1
+            for c in range(a0, e0):
+                k = links[c, 0]
+                m = links[c, 1]
+                a = ell[c, 0]
+                b = ell[c, 1]
+                px, py = _link_error(Y, theta, links, ell, L, c)
+                if px == 0.0 and py == 0.0:
+                    continue
+                pkx, pky = -math.sin(theta[k]), math.cos(theta[k])
+                pmx, pmy = -math.sin(theta[m]), math.cos(theta[m])
+                # A = J M J^T = 2 I + w (a^2 pk pk^T + b^2 pm pm^T)
+                a2 = w_th * a * a
+                b2 = w_th * b * b
+                A11 = 2.0 + a2 * pkx * pkx + b2 * pmx * pmx
+                A12 = a2 * pkx * pky + b2 * pmx * pmy
+                A22 = 2.0 + a2 * pky * pky + b2 * pmy * pmy
+                det = A11 * A22 - A12 * A12
+                lx = (A22 * px - A12 * py) / det
+                ly = (A11 * py - A12 * px) / det
+                Y[k, 0] -= lx
+                Y[k, 1] -= ly
+                Y[m, 0] += lx
+                Y[m, 1] += ly
+                theta[k] -= w_th * a * (pkx * lx + pky * ly)
+                theta[m] += w_th * b * (pmx * lx + pmy * ly)
+        total += sweeps
+        worst_all = max(worst_all, worst)
+    return total, math.sqrt(worst_all)
+
+
+@njit(cache=True)
+def _links_residual(Y, theta, links, ell, L, psi):
+    """psi[c] = Psi_c (minimal image); returns max_c |Psi_c|."""
+    worst = 0.0
+    for c in range(links.shape[0]):
+        k = links[c, 0]
+        m = links[c, 1]
+        dx = Y[k, 0] - Y[m, 0]
+        dy = Y[k, 1] - Y[m, 1]
+        dx -= L * math.floor(dx / L + 0.5)
+        dy -= L * math.floor(dy / L + 0.5)
+        px = dx + ell[c, 0] * math.cos(theta[k]) - ell[c, 1] * math.cos(theta[m])
+        py = dy + ell[c, 0] * math.sin(theta[k]) - ell[c, 1] * math.sin(theta[m])
+        psi[c, 0] = px
+        psi[c, 1] = py
+        e = math.sqrt(px * px + py * py)
+        if e > worst:
+            worst = e
+    return worst
+
+
+@njit(cache=True)
+def _links_geometry(theta, links, ell, w_th, pk, pm, P):
+    """Perpendiculars omega_perp of both fibres of each link, and the inverse 2x2 diagonal
+    blocks P_c = (J M J^T)_cc^-1 (block-Jacobi preconditioner), stored as (P11, P12, P22)."""
+    for c in range(links.shape[0]):
+        k = links[c, 0]
+        m = links[c, 1]
+        pk[c, 0] = -math.sin(theta[k])
+        pk[c, 1] = math.cos(theta[k])
+        pm[c, 0] = -math.sin(theta[m])
+        pm[c, 1] = math.cos(theta[m])
+        a2 = w_th * ell[c, 0] * ell[c, 0]
+        b2 = w_th * ell[c, 1] * ell[c, 1]
+        A11 = 2.0 + a2 * pk[c, 0] * pk[c, 0] + b2 * pm[c, 0] * pm[c, 0]
+        A12 = a2 * pk[c, 0] * pk[c, 1] + b2 * pm[c, 0] * pm[c, 1]
+        A22 = 2.0 + a2 * pk[c, 1] * pk[c, 1] + b2 * pm[c, 1] * pm[c, 1]
+        det = A11 * A22 - A12 * A12
+        P[c, 0] = A22 / det
+        P[c, 1] = -A12 / det
+        P[c, 2] = A11 / det
+
+
+@njit(cache=True)
+def _link_clusters(links, m):
+    """Connected components of the link graph (union-find over the m fibres). Returns (order,
+    starts): the links of cluster c are order[starts[c]:starts[c+1]], clusters ordered by their
+    smallest fibre index, links kept in input order inside a cluster."""
+    parent = np.arange(m)
+    for c in range(links.shape[0]):
+        a = links[c, 0]
+        b = links[c, 1]
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        while parent[b] != b:
+            parent[b] = parent[parent[b]]
+            b = parent[b]
+        if a != b:
+            if a < b:
+                parent[b] = a
+            else:
+                parent[a] = b
+    nl = links.shape[0]
+    root = np.empty(nl, np.int64)
+    for c in range(nl):
+        a = links[c, 0]
+        while parent[a] != a:
+            a = parent[a]
+        root[c] = a
+    order = np.argsort(root, kind="mergesort")
+    starts = [0]
+    for i in range(1, nl):
+        if root[order[i]] != root[order[i - 1]]:
+            starts.append(i)
+    starts.append(nl)
+    return order, np.array(starts, np.int64)
+
+
+@njit(cache=True)
+def _links_JT(links, ell, pk, pm, lam, vY, vth, a, e):
+    """(vY, vth) = J^T lam for the links a..e-1 (one cluster): only their fibres are written."""
+    for c in range(a, e):
+        k = links[c, 0]
+        m = links[c, 1]
+        vY[k, 0] = 0.0
+        vY[k, 1] = 0.0
+        vth[k] = 0.0
+        vY[m, 0] = 0.0
+        vY[m, 1] = 0.0
+        vth[m] = 0.0
+    for c in range(a, e):
+        k = links[c, 0]
+        m = links[c, 1]
+        lx = lam[c, 0]
+        ly = lam[c, 1]
+        vY[k, 0] += lx
+        vY[k, 1] += ly
+        vY[m, 0] -= lx
+        vY[m, 1] -= ly
+        vth[k] += ell[c, 0] * (pk[c, 0] * lx + pk[c, 1] * ly)
+        vth[m] -= ell[c, 1] * (pm[c, 0] * lx + pm[c, 1] * ly)
+
+
+@njit(cache=True)
+def _links_JM(links, ell, pk, pm, w_th, vY, vth, out, a, e):
+    """out = J M v for v = (vY, vth), links a..e-1: the rate of change of Psi along M v."""
+    for c in range(a, e):
+        k = links[c, 0]
+        m = links[c, 1]
+        tk = w_th * vth[k] * ell[c, 0]
+        tm = w_th * vth[m] * ell[c, 1]
+        out[c, 0] = vY[k, 0] - vY[m, 0] + tk * pk[c, 0] - tm * pm[c, 0]
+        out[c, 1] = vY[k, 1] - vY[m, 1] + tk * pk[c, 1] - tm * pm[c, 1]
+
+
+@njit(cache=True)
+def _links_pcg(links, ell, pk, pm, P, w_th, b, lam, tol, max_cg, vY, vth, r, z, d, Ad, a, e, eps):
+    """Block-Jacobi preconditioned conjugate gradients for (J M J^T + eps I) lam = b restricted
+    to the links a..e-1 of one cluster, from the initial guess in lam, until
+    max_c |residual_c| <= tol. r, z, d, Ad are work arrays. Returns the number of iterations."""
+    tol2 = tol * tol
+    _links_JT(links, ell, pk, pm, lam, vY, vth, a, e)
+    _links_JM(links, ell, pk, pm, w_th, vY, vth, Ad, a, e)
+    for c in range(a, e):
+        Ad[c, 0] += eps * lam[c, 0]
+        Ad[c, 1] += eps * lam[c, 1]
+    rr = 0.0
+    rmax = 0.0
+    for c in range(a, e):
+        r0 = b[c, 0] - Ad[c, 0]
+        r1 = b[c, 1] - Ad[c, 1]
+        r[c, 0] = r0
+        r[c, 1] = r1
+        z0 = P[c, 0] * r0 + P[c, 1] * r1
+        z1 = P[c, 1] * r0 + P[c, 2] * r1
+        z[c, 0] = z0
+        z[c, 1] = z1
+        d[c, 0] = z0
+        d[c, 1] = z1
+        rr += r0 * z0 + r1 * z1
+        rmax = max(rmax, r0 * r0 + r1 * r1)
+    it = 0
+    while it < max_cg and rmax > tol2 and rr > 0.0:
+        it += 1
+        _links_JT(links, ell, pk, pm, d, vY, vth, a, e)
+        _links_JM(links, ell, pk, pm, w_th, vY, vth, Ad, a, e)
+        for c in range(a, e):
+            Ad[c, 0] += eps * d[c, 0]
+            Ad[c, 1] += eps * d[c, 1]
+        dAd = 0.0
+        for c in range(a, e):
+            dAd += d[c, 0] * Ad[c, 0] + d[c, 1] * Ad[c, 1]
+        if dAd <= 0.0:
+            break
+        alpha = rr / dAd
+        rr_new = 0.0
+        rmax = 0.0
+        for c in range(a, e):
+            lam[c, 0] += alpha * d[c, 0]
+            lam[c, 1] += alpha * d[c, 1]
+            r0 = r[c, 0] - alpha * Ad[c, 0]
+            r1 = r[c, 1] - alpha * Ad[c, 1]
+            r[c, 0] = r0
+            r[c, 1] = r1
+            z0 = P[c, 0] * r0 + P[c, 1] * r1
+            z1 = P[c, 1] * r0 + P[c, 2] * r1
+            z[c, 0] = z0
+            z[c, 1] = z1
+            rr_new += r0 * z0 + r1 * z1
+            rmax = max(rmax, r0 * r0 + r1 * r1)
+        beta = rr_new / rr
+        rr = rr_new
+        for c in range(a, e):
+            d[c, 0] = z[c, 0] + beta * d[c, 0]
+            d[c, 1] = z[c, 1] + beta * d[c, 1]
+    return it
+
+
+@njit(cache=True)
+def _links_solve(links, ell, pk, pm, P, w_th, b, lam, tol, max_cg, starts, vY, vth, eps):
+    """(J M J^T) lam = b cluster by cluster (the matrix is block diagonal over the connected
+    components of the link graph, so every cluster converges at its own pace and the cost
+    stays linear in the number of links). Returns the total number of CG iterations."""
+    nl = links.shape[0]
+    r = np.empty((nl, 2))
+    z = np.empty((nl, 2))
+    d = np.empty((nl, 2))
+    Ad = np.empty((nl, 2))
+    it = 0
+    for q in range(starts.shape[0] - 1):
+        it += _links_pcg(links, ell, pk, pm, P, w_th, b, lam, tol, max_cg, vY, vth, r, z, d, Ad,
+                         starts[q], starts[q + 1], eps)
+    return it
+
+
+@njit(cache=True)
+def _links_update(links, ell, pk, pm, lam, vY, vth, Y, theta, w_th, sign):
+    """(Y, theta) += sign * M J^T lam, cluster-independent (all links at once)."""
+    nl = links.shape[0]
+    _links_JT(links, ell, pk, pm, lam, vY, vth, 0, nl)
+    for c in range(nl):
+        for k in (links[c, 0], links[c, 1]):
+            if vth[k] != 0.0 or vY[k, 0] != 0.0 or vY[k, 1] != 0.0:
+                Y[k, 0] += sign * vY[k, 0]
+                Y[k, 1] += sign * vY[k, 1]
+                theta[k] += sign * w_th * vth[k]
+                vY[k, 0] = 0.0
+                vY[k, 1] = 0.0
+                vth[k] = 0.0
+
+
+@njit(cache=True)
+def _links_sumsq(Y, theta, links, ell, L):
+    s = 0.0
+    for c in range(links.shape[0]):
+        px, py = _link_error(Y, theta, links, ell, L, c)
+        s += px * px + py * py
+    return s
+
+
+@njit(cache=True)
+def _project_links_newton(Y, theta, links, ell, L, w_th, tol, max_newton, max_cg, starts):
+    """Damped Gauss-Newton projection onto Psi = 0 in the metric M^-1, M = diag(1, 1, w_th) per
+    fibre: dq = -M J^T lam with (J M J^T + eps I) lam = Psi (cluster-wise PCG to tol/10,
+    eps = 1e-9 for the singular systems of redundant link loops), and the step halved until
+    sum |Psi|^2 decreases; repeated until max |Psi| <= tol. Links must be grouped by cluster
+    (``starts`` from :func:`_link_clusters`). Returns (newton iterations, cg iterations,
+    final max |Psi|)."""
+    nl = links.shape[0]
+    m = Y.shape[0]
+    psi = np.empty((nl, 2))
+    worst = _links_residual(Y, theta, links, ell, L, psi)
+    pk = np.empty((nl, 2))
+    pm = np.empty((nl, 2))
+    P = np.empty((nl, 3))
+    lam = np.empty((nl, 2))
+    vY = np.zeros((m, 2))
+    vth = np.zeros(m)
+    Y0 = Y.copy()
+    th0 = theta.copy()
+    newton = 0
+    cg = 0
+    while worst > tol and newton < max_newton:
+        newton += 1
+        _links_geometry(theta, links, ell, w_th, pk, pm, P)
+        lam[:, :] = 0.0
+        cg += _links_solve(links, ell, pk, pm, P, w_th, psi, lam, 0.1 * tol, max_cg, starts, vY, vth, 1e-9)
+        f0 = _links_sumsq(Y, theta, links, ell, L)
+        Y0[:, :] = Y
+        th0[:] = theta
+        alpha = 1.0
+        for _ in range(30):
+            _links_update(links, ell, pk, pm, lam, vY, vth, Y, theta, w_th, -alpha)
+            if _links_sumsq(Y, theta, links, ell, L) < f0:
+                break
+            Y[:, :] = Y0
+            theta[:] = th0
+            alpha *= 0.5
+        else:
+            break  # no decrease along the Newton direction: give up (the caller checks the error)
+        worst = _links_residual(Y, theta, links, ell, L, psi)
+    return newton, cg, worst
+
+
+@njit(cache=True)
+def _tangent_links(theta, links, ell, w_th, gY, gth, mu, rtol, max_cg, starts):
+    """Project the gradient onto the tangent space of the link constraints (in place):
+    g <- g - J^T mu with (J M J^T) mu = J M g, so that the step -M g satisfies J (M g) = 0 up to
+    the CG residual (<= rtol max_c |(J M g)_c|). mu (the link multipliers) is the initial guess
+    and is returned updated. Links grouped by cluster. Returns the number of CG iterations."""
+    nl = links.shape[0]
+    m = gY.shape[0]
+    pk = np.empty((nl, 2))
+    pm = np.empty((nl, 2))
+    P = np.empty((nl, 3))
+    b = np.empty((nl, 2))
+    _links_geometry(theta, links, ell, w_th, pk, pm, P)
+    _links_JM(links, ell, pk, pm, w_th, gY, gth, b, 0, nl)
+    bmax = 0.0
+    for c in range(nl):
+        bmax = max(bmax, math.sqrt(b[c, 0] * b[c, 0] + b[c, 1] * b[c, 1]))
+    vY = np.zeros((m, 2))
+    vth = np.zeros(m)
+    it = _links_solve(links, ell, pk, pm, P, w_th, b, mu, rtol * bmax, max_cg, starts, vY, vth, 0.0)
+    # g -= J^T mu  (the update with M = identity on g: scale theta by 1 / w_th)
+    _links_JT(links, ell, pk, pm, mu, vY, vth, 0, nl)
+    for c in range(nl):
+        for k in (links[c, 0], links[c, 1]):
+            if vth[k] != 0.0 or vY[k, 0] != 0.0 or vY[k, 1] != 0.0:
+                gY[k, 0] -= vY[k, 0]
+                gY[k, 1] -= vY[k, 1]
+                gth[k] -= vth[k]
+                vY[k, 0] = 0.0
+                vY[k, 1] = 0.0
+                vth[k] = 0.0
+    return it
+
+
+# ---- NumPy / Python twins of the constraint kernels (slow, obvious; compared in the tests)
+def link_clusters_reference(pairs: np.ndarray, n_fibers: int) -> np.ndarray:
+    """Cluster label of every link (connected components of the link graph, scipy), twin of
+    :func:`_link_clusters`: two links share a label iff they are connected."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
+    A = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n_fibers, n_fibers))
+    _, lab = connected_components(A, directed=False)
+    return lab[pairs[:, 0]] if len(pairs) else np.zeros(0, np.int64)
+
+
+def tangent_projection_reference(theta, pairs, ell, w_th, gY, gth):
+    """Dense twin of :func:`_tangent_links`: g_T = g - J^T mu with mu the minimum-norm solution
+    of (J M J^T) mu = J M g (pseudo-inverse), J = dPsi/d(Y, theta)."""
+    m, nl = len(theta), len(pairs)
+    J = np.zeros((2 * nl, 3 * m))
+    for c, (k, f) in enumerate(pairs):
+        for row in range(2):
+            J[2 * c + row, 2 * k + row] = 1.0
+            J[2 * c + row, 2 * f + row] = -1.0
+        J[2 * c:2 * c + 2, 2 * m + k] = ell[c, 0] * np.array([-np.sin(theta[k]), np.cos(theta[k])])
+        J[2 * c:2 * c + 2, 2 * m + f] = -ell[c, 1] * np.array([-np.sin(theta[f]), np.cos(theta[f])])
+    Mw = np.concatenate([np.ones(2 * m), np.full(m, w_th)])
+    g = np.concatenate([np.asarray(gY, float).ravel(), np.asarray(gth, float)])
+    mu = np.linalg.pinv(J @ (Mw[:, None] * J.T), rcond=1e-12) @ (J @ (Mw * g))
+    gT = g - J.T @ mu
+    return gT[:2 * m].reshape(m, 2), gT[2 * m:], mu.reshape(nl, 2)
+
+
+def project_cells_reference(X, R, L, tol, max_sweeps):
+    """Python twin of :func:`_project_cells_kernel` over all pairs i < j in lexicographic order
+    (the order of the sorted cell-cell list). Returns (X, sweeps, final relative overlap)."""
+    X = np.array(X, float)
+    n = len(X)
+
+    def worst():
+        w = 0.0
+        for i in range(n):
+            for j in range(i + 1, n):
+                d = minimal_image(X[j] - X[i], L)
+                w = max(w, (R[i] + R[j] - math.hypot(d[0], d[1])) / (R[i] + R[j]))
+        return w
+
+    sweeps = 0
+    w = worst()
+    while w > tol and sweeps < max_sweeps:
+        sweeps += 1
+        for i in range(n):
+            for j in range(i + 1, n):
+                d = minimal_image(X[j] - X[i], L)
+                dist = math.hypot(d[0], d[1])
+                ov = R[i] + R[j] - dist
+                if ov <= 0:
+                    continue
+                u = d / dist if dist > 0 else np.array([1.0, 0.0])
+                X[i] -= 0.5 * ov * u
+                X[j] += 0.5 * ov * u
+        w = worst()
+    return X, sweeps, w
+
+
+def project_links_gs_reference(Y, theta, pairs, ell, L, w_th, tol, max_sweeps):
+    """Python twin of :func:`_project_links_gs` for links given in cluster order: each cluster is
+    swept (each link corrected by dq = -M J^T (J M J^T)^-1 Psi, J and Psi re-evaluated link by link)
+    until its max |Psi| <= tol. Returns (Y, theta)."""
+    Y = np.array(Y, float)
+    theta = np.array(theta, float)
+    lab = link_clusters_reference(pairs, len(theta))
+
+    def psi(c):
+        k, f = pairs[c]
+        return minimal_image(Y[k] - Y[f], L) + ell[c, 0] * np.array([np.cos(theta[k]), np.sin(theta[k])]) \
+            - ell[c, 1] * np.array([np.cos(theta[f]), np.sin(theta[f])])
+
+    c0 = 0
+    while c0 < len(pairs):
+        c1 = c0
+        while c1 < len(pairs) and lab[c1] == lab[c0]:
+            c1 += 1
+        for _ in range(max_sweeps):
+            if max(np.hypot(*psi(c)) for c in range(c0, c1)) <= tol:
+                break
+            for c in range(c0, c1):
+                k, f = pairs[c]
+                P = psi(c)
+                pk = np.array([-np.sin(theta[k]), np.cos(theta[k])])
+                pf = np.array([-np.sin(theta[f]), np.cos(theta[f])])
+                J = np.zeros((2, 6))
+                J[:, 0:2] = np.eye(2)
+                J[:, 2] = ell[c, 0] * pk
+                J[:, 3:5] = -np.eye(2)
+                J[:, 5] = -ell[c, 1] * pf
+                Mw = np.array([1, 1, w_th, 1, 1, w_th], float)
+                dq = -(Mw[:, None] * J.T) @ np.linalg.solve(J @ (Mw[:, None] * J.T), P)
+                Y[k] += dq[0:2]
+                theta[k] += dq[2]
+                Y[f] += dq[3:5]
+                theta[f] += dq[5]
+        c0 = c1
+    return Y, theta
+
+
+def constraint_violations(tissue: Tissue, params: Params | None = None) -> tuple[float, float]:
+    """(max_ij (R_i+R_j-|X_i-X_j|)^+/(R_i+R_j), max_km |Psi_km|/L_f), cells paired by cell lists."""
+    L_f = (params or Params()).L_f
+    ov = 0.0
+    if tissue.n_cells > 1:
+        cut = 2.0 * float(tissue.R.max())
+        if cut > 0:
+            cc = pairs_within(wrap_positions(tissue.X, tissue.box_length), tissue.box_length, cut)
+            ov = float(_cell_overlaps(tissue.X, tissue.R, cc, tissue.box_length))
+    le = 0.0
+    if tissue.n_links:
+        le = float(_link_errors_max(tissue.Y, tissue.theta, tissue.pairs, tissue.ell, tissue.box_length)) / L_f
+    return ov, le
+
+
+def _violations(X, R, Y, theta, pairs, ell, L, params: Params, nl: NeighbourLists):
+    """(max relative overlap, max |Psi| / L_f) with the current lists (valid for X)."""
+    if not nl.is_valid(X, Y, R, L, params):
+        _rebuild(nl, X, Y, R, L, params)
+    ov = float(_cell_overlaps(X, R, nl.cell_cell, L)) if len(X) > 1 else 0.0
+    le = float(_link_errors_max(Y, theta, pairs, ell, L)) / params.L_f if len(pairs) else 0.0
+    return ov, le
+
+
+def _project(X, R, Y, theta, pairs, ell, L, params: Params, nl: NeighbourLists, starts, initial: bool = False):
+    """Project (in place) onto the constraints, to solver_projection_tol_factor times the
+    tolerances: links by Gauss-Seidel sweeps, then Newton-PCG if the sweeps stall (redundant
+    link loops); cells by Gauss-Seidel sweeps, rebuilding the lists when cells moved too far.
+    Returns (GS sweeps + Newton-CG iterations, max relative overlap, max |Psi| / L_f)."""
+    w_th = params.solver_theta_factor
+    f = params.solver_projection_tol_factor
+    work = 0
+    le = 0.0
+    if len(pairs):
+        tol_l = f * params.link_tol * params.L_f
+        le = _link_errors_max(Y, theta, pairs, ell, L)
+        if le > params.solver_projection_trigger * params.link_tol * params.L_f:
+            s, le = _project_links_gs(Y, theta, pairs, ell, L, w_th, tol_l, params.solver_gs_sweeps, starts)
+            work += s
+        # Newton only when Gauss-Seidel stalls above the tolerance (or, for the start, the trigger):
+        # on a nearly degenerate link loop it may move the fibres far
+        if le > (params.solver_projection_trigger if initial else 1.0) * params.link_tol * params.L_f:
+            nn, cg, le = _project_links_newton(Y, theta, pairs, ell, L, w_th, tol_l,
+                                               params.solver_projection_iter, params.solver_cg_max_iter, starts)
+            work += nn + cg
+    tol_c = f * params.overlap_tol
+    ov = 0.0
+    for _ in range(100):
+        if not nl.is_valid(X, Y, R, L, params):
+            _rebuild(nl, X, Y, R, L, params)
+        s, ov = _project_cells_kernel(X, R, nl.cell_cell, L, tol_c, params.solver_projection_iter)
+        work += s
+        if nl.is_valid(X, Y, R, L, params):
+            break
+        # cells moved by more than the skin during the sweeps: rebuild and go on
+    else:
+        _rebuild(nl, X, Y, R, L, params)
+        ov = _cell_overlaps(X, R, nl.cell_cell, L)
+    return work, ov, le / params.L_f
+
+
+def project_constraints(tissue: Tissue, params: Params, nl: NeighbourLists | None = None) -> Tissue:
+    """A copy of ``tissue`` projected onto the constraints by the sweeps of :func:`relax`
+    (no energy involved), canonicalised."""
+    t = tissue.copy()
+    nl = update_neighbour_lists(nl, t, params)
+    order, starts = _link_clusters(t.pairs, t.n_fibers)
+    pairs, ell = t.pairs[order], t.ell[order]
+    _project(t.X, t.R, t.Y, t.theta, pairs, ell, t.box_length, params, nl, starts, initial=True)
+    return t.canonicalise()
