@@ -18,7 +18,7 @@ rule quantify:
     conda:
         "../../environment.yml"
     shell:
-        numba_env() + " ecmfate quantify {input} {params.sets} -o {output} > {log} 2>&1"
+        ecmfate_cli() + " quantify {input} {params.sets} -o {output} > {log} 2>&1"
 
 
 rule quantify_video:
@@ -38,7 +38,7 @@ rule quantify_video:
     conda:
         "../../environment.yml"
     shell:
-        numba_env() + " ecmfate quantify {input} {params.sets} -o {output} > {log} 2>&1"
+        ecmfate_cli() + " quantify {input} {params.sets} -o {output} > {log} 2>&1"
 
 
 rule upsilon_table:

@@ -83,6 +83,23 @@ def numba_env(threads="{threads}"):
     return f"NUMBA_NUM_THREADS={threads} NUMBA_CACHE_DIR={NUMBA_CACHE} MPLBACKEND=Agg"
 
 
+def _python():
+    """The interpreter a rule's shell command runs the package with: the one running Snakemake
+    (so a rule never depends on the caller's PATH: `.venv/bin/snakemake` works without an
+    activated virtualenv), or the job's own `python` under --use-conda, where the job runs in
+    the environment.yml environment instead."""
+    from snakemake.settings.types import DeploymentMethod
+
+    if DeploymentMethod.CONDA in workflow.deployment_settings.deployment_method:
+        return "python"
+    return shlex.quote(sys.executable)
+
+
+def ecmfate_cli(threads="{threads}"):
+    """Shell prefix of a rule that calls the command line: `<env> <python> -m ecmfate`."""
+    return f"{numba_env(threads)} {_python()} -m ecmfate"
+
+
 def point_path(pattern, **point):
     return pattern.format(**{k: (fmt(v) if k != "tissue" else v) for k, v in point.items()})
 

@@ -1,5 +1,6 @@
 # Simulations: numba warm-up, homeostasis per (tissue, seed), injury, reconstruction per grid point.
-# Every rule is a thin call of the `ecmfate` command line; logs show the progress lines.
+# Every rule is a thin call of the `ecmfate` command line (`python -m ecmfate`, see ecmfate_cli in
+# common.smk); logs show the progress lines.
 
 wildcard_constraints:
     tissue="[A-Za-z][A-Za-z0-9_-]*",
@@ -23,7 +24,7 @@ rule warm_numba_cache:
     conda:
         "../../environment.yml"
     shell:
-        numba_env() + " ecmfate warmup > {log} 2>&1"
+        ecmfate_cli() + " warmup > {log} 2>&1"
 
 
 rule homeostasis:
@@ -48,7 +49,7 @@ rule homeostasis:
     conda:
         "../../environment.yml"
     shell:
-        numba_env() + " ecmfate homeostasis --chi-l {params.chi_l} --nu-d {params.nu_d} --seed {wildcards.seed} "
+        ecmfate_cli() + " homeostasis --chi-l {params.chi_l} --nu-d {params.nu_d} --seed {wildcards.seed} "
         "{params.sets} -o {output} > {log} 2>&1"
 
 
@@ -69,7 +70,7 @@ rule injure:
     conda:
         "../../environment.yml"
     shell:
-        numba_env() + " ecmfate injure {input} -o {output} > {log} 2>&1"
+        ecmfate_cli() + " injure {input} -o {output} > {log} 2>&1"
 
 
 rule reconstruct:
@@ -92,7 +93,7 @@ rule reconstruct:
     conda:
         "../../environment.yml"
     shell:
-        numba_env() + " ecmfate reconstruct {input} --nu-f {wildcards.nu_f} --P-f {wildcards.P_f} "
+        ecmfate_cli() + " reconstruct {input} --nu-f {wildcards.nu_f} --P-f {wildcards.P_f} "
         "--nu-D {wildcards.nu_D} --seed {wildcards.seed} {params.sets} -o {output} > {log} 2>&1"
 
 
@@ -121,6 +122,6 @@ rule reconstruct_video:
     conda:
         "../../environment.yml"
     shell:
-        numba_env() + " ecmfate reconstruct {input} --nu-f {params.nu_f} --P-f {params.P_f} "
+        ecmfate_cli() + " reconstruct {input} --nu-f {params.nu_f} --P-f {params.P_f} "
         "--nu-D {params.nu_D} --seed {params.seed} {params.sets} --set snapshot_every={params.every} "
         "-o {output} > {log} 2>&1"
