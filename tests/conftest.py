@@ -47,3 +47,18 @@ def random_tissue(params: Params, seed: int = 0, n_cells: int = 10, link_prob: f
     take = rng.random(len(pairs)) < link_prob
     t.add_links(pairs[take], np.stack([s[take], tt[take]], 1))
     return t
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "paper: paper-size runs outside CI; deselected unless -m names them "
+                                       "(pytest -m paper)")
+
+
+def pytest_collection_modifyitems(config, items):
+    """Deselect (not skip) the ``paper`` tests unless a -m expression is given."""
+    if config.getoption("markexpr", ""):
+        return
+    keep = [item for item in items if item.get_closest_marker("paper") is None]
+    if len(keep) != len(items):
+        config.hook.pytest_deselected(items=[item for item in items if item.get_closest_marker("paper")])
+        items[:] = keep

@@ -1,0 +1,241 @@
+"""End-to-end science checks of the time-step loop (protocols._run_phase), small and fast.
+
+Each test is about one process of the loop and fails when that process is dropped from it
+(docs/reliability.md lists the mutations): cells appear and the homeostasis settles at the
+cell number of the model's regulation (the population cap n_cells_target); cells grow by the
+growth law; links break at nu_d and form at nu_l; after the cut, fibre diamonds and signals
+appear at the wound edges; signals die at nu_D and move along the fibres; W~_k follows the local
+alignment. The checks compare with closed forms (growth law, Markov chain of a link, exponential
+death) or with geometry, never with the kernels that the loop calls.
+
+The paper-size homeostasis (190 cells +- 15 %, about 10 s) is marked ``paper`` and ``slow``: the
+default ``pytest`` (``make test``) deselects it (tests/conftest.py); run it with
+``pytest -m paper tests/test_science.py``.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from ecmfate import protocols
+from ecmfate.neighbours import crossing_pairs
+from ecmfate.params import Params
+from ecmfate.state import Tissue, wrap_positions
+
+#: side 12 (the smoke tissue): 177 fibres, 21 cells (the paper's densities)
+SMALL = dict(domain_area=144.0, n_fibers=177, N_omega=144, n_cells_target=21)
+#: side 24, wound |x| <= 6: wide enough for the edges to differ from the wound's centre
+WIDE = dict(domain_area=576.0, n_fibers=708, N_omega=576, n_cells_target=84)
+
+
+def _binomial_ok(k, n, p, z=5.0):
+    """|k - n p| within z binomial standard deviations (and at least 1)."""
+    return abs(k - n * p) <= max(z * math.sqrt(n * p * (1 - p)), 1.0)
+
+
+# ====================================================================== homeostasis
+@pytest.fixture(scope="module")
+def hom():
+    params = Params(**SMALL, t_homeostasis=6.0, snapshot_every=0.5, snapshot_times=())
+    return params, protocols.homeostasis(params, seed=1)
+
+
+def test_cells_appear_and_the_homeostasis_settles_at_the_regulated_number(hom):
+    """nu_a(X) inseminates cells into the empty network; the regulation (insemination off while
+    the tissue holds n_cells_target cells) stops them there, and cells never die."""
+    params, run = hom
+    n = run.timeseries["n_cells"]
+    assert n[0] == 0 and run.snapshots[0].n_cells == 0
+    assert np.all(np.diff(n) >= 0)
+    first = int(np.argmax(n == params.n_cells_target))
+    assert n[first] == params.n_cells_target and run.timeseries["t"][first] <= 5.0, n
+    assert np.all(n[first:] == params.n_cells_target), n
+    # the births were spread over several steps (a Poisson process, not one burst)
+    assert len(np.unique(n[: first + 1])) >= 4, n
+    last = run.snapshots[-1]
+    assert last.phase == "homeostasis" and last.n_cells == params.n_cells_target
+
+
+def test_cells_grow_by_the_growth_law(hom):
+    """R^3 += K_g (1 + eta rho_g)/(1 + rho_g/2) per step, K_g = R_max^3 dt/t_g, capped at R_max
+    (paper, "Cell growth"), checked between two snapshots for the cells present in both."""
+    params, run = hom
+    a, b = run.snapshots[-2], run.snapshots[-1]
+    steps = round((b.t - a.t) / params.dt)
+    n = a.n_cells
+    assert n > 0 and steps > 0
+    K = params.R_max**3 * params.dt / params.t_g / (1 + params.rho_g / 2)
+    expected = np.minimum(np.cbrt(a.R**3 + steps * K * (1 + a.eta * params.rho_g)), params.R_max)
+    assert np.array_equal(b.eta[:n], a.eta)
+    np.testing.assert_allclose(b.R[:n], expected, rtol=1e-12, atol=0)
+    assert np.all(b.R[:n] > params.R_new)  # they all grew from R_new
+    # from birth at R_new: the volume grows linearly with the age
+    born = run.snapshots[1]
+    assert born.n_cells > 0 and np.all(born.R >= params.R_new) and np.any(born.R > params.R_new)
+
+
+def _link_table(tissue: Tissue, params: Params):
+    """{(k, m): linked?} for every crossing pair of fibres."""
+    cand, _, _ = crossing_pairs(wrap_positions(tissue.Y, tissue.box_length), tissue.theta, params.L_f,
+                                tissue.box_length)
+    linked = {tuple(p) for p in np.sort(tissue.pairs, axis=1).tolist()}
+    return {tuple(p): tuple(p) in linked for p in np.sort(cand, axis=1).tolist()}
+
+
+def test_links_break_at_nu_d_and_form_at_nu_l():
+    """One step of the homeostasis from the relaxed initial network (no cell, nu_a = 0): every link
+    breaks with p_d = 1 - exp(-nu_d dt) and every crossing pair unlinked at the start links with
+    p_l = 1 - exp(-nu_l dt), nu_l = chi_l/(1 - chi_l) nu_d (paper sec. 2 (iii)); no other pair links."""
+    broken = kept_n = formed = free_n = 0
+    for seed in (2, 3):
+        params = Params(**WIDE, nu_a=0.0, chi_l=0.6, nu_d=8.0, t_homeostasis=0.05, snapshot_every=0.05,
+                        snapshot_times=())
+        run = protocols.homeostasis(params, seed=seed)
+        start, end = run.snapshots[0], run.snapshots[-1]
+        assert end.t == pytest.approx(params.dt) and end.n_fibers == start.n_fibers  # fibre indices kept
+        crossing = _link_table(start, params)
+        before = {tuple(p) for p in np.sort(start.pairs, axis=1).tolist()}
+        after = {tuple(p) for p in np.sort(end.pairs, axis=1).tolist()}
+        new = after - before
+        free = {p for p, linked in crossing.items() if not linked}
+        assert new <= free, sorted(new - free)[:5]
+        broken += len(before - after)
+        kept_n += len(before)
+        formed += len(new)
+        free_n += len(free)
+    p_d = -math.expm1(-params.nu_d * params.dt)
+    p_l = -math.expm1(-params.nu_l * params.dt)
+    assert params.nu_l == pytest.approx(1.5 * params.nu_d)
+    assert kept_n >= 200 and free_n >= 100, (kept_n, free_n)
+    assert _binomial_ok(broken, kept_n, p_d), (broken, kept_n, p_d)
+    assert _binomial_ok(formed, free_n, p_l), (formed, free_n, p_l)
+
+
+# ====================================================================== the wound
+@pytest.fixture(scope="module")
+def wound():
+    """A side-24 tissue (84 cells), cut, and 0.25 t_ref of reconstruction (snapshot after 1 step)."""
+    params = Params(**WIDE, t_homeostasis=4.0, t_reconstruction=0.25, snapshot_every=0.25,
+                    snapshot_times=(0.05,), nu_f=2.0, P_f=0.5, nu_D=0.5)
+    hom = protocols.homeostasis(params, seed=1)
+    pre, injured = protocols.injure(hom.snapshots[-1], params)
+    return params, injured, protocols.reconstruct(pre, injured, params, seed=3)
+
+
+def _edge_distance(P, params):
+    """Distance in x of each point to the nearest wound edge |x| = x_max/2, negative outside the wound."""
+    x = np.abs(wrap_positions(P, params.box_length)[:, 0])
+    return 0.25 * params.box_length - x
+
+
+def test_after_the_cut_fibre_diamonds_appear_at_the_wound_edges(wound):
+    """nu_f(X) needs a steep density gradient and a low density: the new fibres (linked diamonds)
+    lie in the wound, near its edges (paper sec. 2 (i), Fig. 3) -- not spread over the wound."""
+    params, injured, run = wound
+    half = 0.25 * params.box_length  # half width of the wound: 6
+    for snap in run.snapshots[2:]:
+        new = snap.is_new
+        assert new.sum() >= 8 and new.sum() % 4 == 0, new.sum()
+        d = _edge_distance(snap.Y[new], params)
+        assert np.mean(d > -1.5) >= 0.95, d.min()  # inside the wound (or within a PIC box of its edge)
+        # uniform points in the wound have a median distance half / 2 = 3 to the edge
+        assert np.median(d) < 0.4 * half, np.median(d)
+    assert run.snapshots[-1].n_links > injured.n_links
+
+
+def test_after_the_cut_signals_appear_at_the_wound_edges(wound):
+    """nu_R(X) has the edge factor of nu_f: the injury signals appear near the wound edges."""
+    params, injured, run = wound
+    assert injured.n_signals == 0
+    half = 0.25 * params.box_length
+    first = run.snapshots[2]
+    assert first.t == pytest.approx(injured.t + params.dt)
+    for snap in (first, run.snapshots[-1]):
+        assert snap.n_signals >= 50, snap.n_signals
+        d = _edge_distance(snap.Z, params)
+        assert np.mean(d > -1.5) >= 0.95, np.sort(d)[:10]
+        assert np.median(d) < 0.4 * half, np.median(d)
+
+
+# ====================================================================== signals on a lattice
+def _lattice(phase: str, n_signals: int = 0, rng=None, blob=None) -> tuple[Tissue, Params]:
+    """Side 12, 72 horizontal fibres (theta = 0) on a 6 x 12 lattice (spacing 2 in x, 1 in y: no
+    fibre touches another), no cell; W~_k = W0; ``blob``: signals N(0, blob^2) around the fibre at
+    the origin, else ``n_signals`` uniform ones."""
+    params = Params(domain_area=144.0, n_fibers=72, N_omega=144, nu_a=0.0, nu_f=0.0, nu_R=0.0,
+                    t_reconstruction=0.25, snapshot_every=0.05, snapshot_times=())
+    L = params.box_length
+    gx, gy = np.meshgrid(np.arange(-6.0, 6.0, 2.0), np.arange(-6.0, 6.0, 1.0))
+    Y = np.stack([gx.ravel(), gy.ravel()], 1)
+    rng = rng or np.random.default_rng(0)
+    if blob is not None:
+        Z = rng.normal(0.0, blob, (n_signals, 2))
+    else:
+        Z = rng.uniform(-L / 2, L / 2, (n_signals, 2))
+    t = Tissue(box_length=L, Y=Y, theta=np.zeros(len(Y)), is_new=np.zeros(len(Y), bool),
+               W_cell=np.full(len(Y), params.W0), Z=Z, t=10.0, phase=phase)
+    return t, params
+
+
+def _reconstruct_lattice(n_signals, blob=None, **over):
+    pre, params = _lattice("homeostasis")
+    injured, _ = _lattice("injured", n_signals, blob=blob)
+    params = params.replace(**over)
+    return params, injured, protocols.reconstruct(pre, injured, params, seed=4)
+
+
+def test_signals_die_at_nu_D():
+    """Each signal dies with probability 1 - exp(-nu_D dt) per step: after T the survivors are
+    Binomial(N, exp(-nu_D T)), at every snapshot; none is born (nu_R* = 0)."""
+    nu_D, N = 2.0, 600
+    params, injured, run = _reconstruct_lattice(N, nu_D=nu_D, t_reconstruction=0.5)
+    ts = run.timeseries
+    assert ts["n_signals"][0] == N and np.all(np.diff(ts["n_signals"]) <= 0)
+    for t, k in zip(ts["t"][1:], ts["n_signals"][1:]):
+        assert _binomial_ok(k, N, math.exp(-nu_D * (t - injured.t))), (t, k)
+    assert ts["n_signals"][-1] < 0.5 * N
+    # and a zero rate keeps them all
+    _, _, still = _reconstruct_lattice(50, nu_D=0.0)
+    assert still.snapshots[-1].n_signals == 50
+
+
+def test_signals_move_along_the_fibres():
+    """D(X) = d0 sum omega (x) omega over the fibres near X: a blob of signals on a horizontal fibre
+    spreads along it (x) and not across it (y); no signal dies (nu_D* = 0), so the order is kept."""
+    params, injured, run = _reconstruct_lattice(200, blob=0.08, nu_D=0.0)
+    Z0 = injured.Z
+    Z1 = run.snapshots[-1].Z
+    assert len(Z1) == len(Z0)
+    dx = Z1[:, 0] - Z0[:, 0]
+    dy = Z1[:, 1] - Z0[:, 1]
+    np.testing.assert_allclose(dy, 0.0, atol=1e-12)
+    assert np.abs(dx).max() > 0.05 and np.var(Z1[:, 0]) > 1.5 * np.var(Z0[:, 0]), (np.abs(dx).max(),
+                                                                                   np.var(Z1[:, 0]), np.var(Z0[:, 0]))
+    # the blob spreads outwards: signals right of the centre move right, left ones left
+    moved = np.abs(dx) > 1e-6
+    outwards = np.sign(dx[moved]) == np.sign(Z0[moved, 0] - Z0[:, 0].mean())
+    assert moved.sum() > 0.5 * len(dx) and outwards.mean() > 0.9, (moved.sum(), outwards.mean())
+
+
+def test_cell_fibre_strength_follows_the_local_alignment():
+    """W~_k = W0 + (W1 - W0) S_k: every lattice fibre has 2 parallel neighbours within r_al, so
+    S_k = 1 and W~_k = W1 after a step, although the tissue started with W0 everywhere."""
+    params, injured, run = _reconstruct_lattice(0)
+    assert np.all(injured.W_cell == params.W0)
+    for snap in run.snapshots[2:]:
+        np.testing.assert_allclose(snap.W_cell, params.W1, rtol=1e-9)
+
+
+# ====================================================================== paper size
+@pytest.mark.slow
+@pytest.mark.paper
+def test_paper_size_homeostasis_has_190_cells():
+    """The paper's tissue (|Omega| = 1300, 1600 fibres, 40 t_ref): N_a = 190 cells +- 15 %
+    (paper Table 1) at the end of the homeostasis, reached well before it."""
+    params = Params(snapshot_every=10.0, snapshot_times=())
+    run = protocols.homeostasis(params, seed=1)
+    n = run.timeseries["n_cells"]
+    assert abs(n[-1] - 190) <= 0.15 * 190, n[-1]
+    assert run.snapshots[-1].t == pytest.approx(40.0)
+    assert np.all(n[np.asarray(run.timeseries["t"]) >= 20.0] == n[-1])
