@@ -388,7 +388,8 @@ def test_fibre_potential_hand_worked():
 
 
 def test_fibre_potential_agrees_with_mechanics():
-    mechanics = pytest.importorskip("ecmfate.mechanics", reason="ecmfate.mechanics not importable yet")
+    from ecmfate import mechanics
+
     p = Params()
     pts = [(0.3, 0.5), (0.9, 0.2), (-0.5, -0.7), (0.0, 1.0), (1.1, 0.1)]
     for X in pts:
@@ -409,7 +410,8 @@ def test_cic_weights_match_pic_deposit():
     assert w == pytest.approx([0.38 * 0.64, 0.62 * 0.64, 0.62 * 0.36, 0.38 * 0.36]) and w.sum() == pytest.approx(1)
     with pytest.raises(ValueError):
         appendix.cic_weights(1.5, 0.2)
-    fields = pytest.importorskip("ecmfate.fields", reason="ecmfate.fields not importable yet")
+    from ecmfate import fields
+
     L, n = 10.0, 10
     dx = L / n
     x, y = -5.0 + 3 * dx + 0.62 * dx, -5.0 + 6 * dx + 0.36 * dx

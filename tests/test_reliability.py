@@ -533,6 +533,64 @@ def test_reconstruct_killed_while_writing_leaves_no_output_and_rerun_sweeps_temp
     assert io.read_run(out).snapshots[-1].phase == "reconstruction"
 
 
+# every atomic writer of ecmfate, as a line of Python writing to OUT (a pathlib.Path)
+ATOMIC_WRITERS = {
+    "hdf5": "from ecmfate import io; from ecmfate.params import Params; from ecmfate.state import Tissue\n"
+            "io.write_run(OUT, Params(), [Tissue(box_length=Params().box_length)])",
+    "csv": "import pandas as pd; from ecmfate.tables import write_csv_atomic\n"
+           "write_csv_atomic(pd.DataFrame({'a': [1, 2]}), OUT)",
+    "text": "from ecmfate.tables import write_text_atomic\nwrite_text_atomic('# Table 1\\n', OUT)",
+    "png": "import matplotlib.pyplot as plt; from ecmfate.plotting.style import save\n"
+           "save(plt.figure(figsize=(1, 1)), OUT, formats=('png',))",
+    "pdf": "import matplotlib.pyplot as plt; from ecmfate.plotting.style import save\n"
+           "save(plt.figure(figsize=(1, 1)), OUT, formats=('pdf',))",
+    "mp4": "import numpy as np; from ecmfate.params import Params; from ecmfate.state import Tissue\n"
+           "from ecmfate.plotting.video import render_video\n"
+           "P = Params(domain_area=144.0, n_fibers=4, N_omega=144)\n"
+           "T = Tissue(box_length=P.box_length, Y=[[0, 0], [1, 1], [2, 0], [-2, 1]], theta=[0, 1, -1, 0.5], t=1.0,"
+           " phase='homeostasis')\n"
+           "render_video(T, [T.with_phase('reconstruction', 1.5)], ([0.0, 0.5], [1.0, 0.5]), P, OUT, fps=2, dpi=40)",
+}
+TARGETS = {"hdf5": "x.h5", "csv": "x.csv", "text": "x.md", "png": "x.png", "pdf": "x.pdf", "mp4": "x.mp4"}
+
+
+@pytest.mark.parametrize("writer", list(ATOMIC_WRITERS))
+def test_writer_killed_before_the_rename_leaves_a_named_temp_that_the_next_write_sweeps(tmp_path, writer):
+    """kill -9 at the last moment of every atomic writer (os.replace patched to kill the process):
+    no target, one temporary file whose name (io.temp_path) gives the target and the dead writer;
+    the next write of the same target removes it."""
+    out = tmp_path / "out" / TARGETS[writer]
+    src = str(Path(io.__file__).resolve().parents[1])  # the ecmfate this test imports
+    code = (f"import os, signal, sys\nsys.path.insert(0, {src!r})\nfrom pathlib import Path\nOUT = Path(sys.argv[1])\n"
+            "os.replace = lambda a, b: os.kill(os.getpid(), signal.SIGKILL)\n" + ATOMIC_WRITERS[writer] + "\n")
+    proc = subprocess.Popen([sys.executable, "-c", code, str(out)], stderr=subprocess.PIPE, text=True, env=env())
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == -signal.SIGKILL, err
+    left = [p.name for p in out.parent.iterdir()]
+    assert len(left) == 1 and not out.exists(), left
+    owner = io.parse_temp_name(left[0])
+    assert owner == (out.name, proc.pid, socket.gethostname(), "tmp"), left
+    assert (out.parent / left[0]).stat().st_size > 0  # it was written, only not renamed
+    # the same write again (in this process): the stale file is swept, the target appears
+    exec(ATOMIC_WRITERS[writer], {"OUT": out})
+    assert [p.name for p in out.parent.iterdir()] == [out.name]
+
+
+def test_temp_names_are_recognised_and_nothing_else_is():
+    host = socket.gethostname()
+    for target, ext in [("x.h5", ""), ("fig.a.b.png", "png"), ("v.mp4", ".mp4"), ("seed~1.csv", "")]:
+        name = io.temp_path(Path("/some/dir") / target, ext=ext).name
+        assert io.parse_temp_name(name) == (target, os.getpid(), host, "tmp"), name
+        assert name.startswith(f".{target}.") and name.endswith(f".tmp.{ext.lstrip('.')}" if ext else ".tmp")
+    assert io.parse_temp_name(io.temp_path("a/x.h5", "probe").name).kind == "probe"
+    assert io.parse_temp_name(".x.h5.12@node1.cluster.org.tmp") == ("x.h5", 12, "node1.cluster.org", "tmp")
+    for other in ["x.h5", ".x.h5", ".x.h5.tmp", ".x.h5.abc@h.tmp", ".x.png.k2j3h4g5.tmp.png", ".numba_warm.done",
+                  "x.h5.12@h.tmp", ".x.h5.12@h.tmpx"]:
+        assert io.parse_temp_name(other) is None, other
+    with pytest.raises(ValueError, match="kind"):
+        io.temp_path("x.h5", "junk")
+
+
 # ============================================================ result checks
 def check_results(work: Path):
     """(problems, temporary files) of every file under results/: each .h5 opens with
@@ -542,11 +600,13 @@ def check_results(work: Path):
         if not p.is_file():
             continue
         rel = p.relative_to(work).as_posix()
-        if ".tmp" in p.name or p.name.endswith(".probe"):
+        if io.is_temp_name(p.name):
             temps.append(rel)
             continue
         try:
             data = p.read_bytes()
+            if p.name.startswith(".") and p.name != ".numba_warm.done":
+                raise AssertionError("hidden file that is not an ecmfate temporary file (io.temp_path)")
             if p.suffix == ".h5":
                 assert io.read_run(p).snapshots
             elif p.suffix == ".csv":
@@ -750,8 +810,12 @@ def test_kill_points_hit_the_intended_stage(kill_drill):
 def test_after_each_kill_every_result_file_is_complete(kill_drill):
     for rec in kill_drill["records"]:
         assert rec["problems"] == [], (rec["stage"], rec["problems"])
-        ours = [t for t in rec["temps"] if t.endswith((".h5.tmp", ".csv.tmp")) or t.endswith(".probe")]
-        assert ours == [], (rec["stage"], ours)
+        # a writer killed in its last milliseconds may leave its temporary file: it must name a dead
+        # writer on this host (so the next write of its target sweeps it) and a target to be redone
+        for t in rec["temps"]:
+            owner = io.parse_temp_name(Path(t).name)
+            assert owner.host == socket.gethostname() and not io._pid_alive(owner.pid), (rec["stage"], t)
+            assert (Path(t).parent / owner.target).as_posix() in rec["planned"], (rec["stage"], t)
 
 
 @pytest.mark.slow
@@ -782,7 +846,7 @@ def test_resumed_run_completes_with_readable_results(kill_drill):
     assert missing == []
     problems, temps = check_results(work)
     assert problems == []
-    assert [t for t in temps if t.endswith((".h5.tmp", ".csv.tmp", ".probe"))] == []
+    assert temps == []
     assert snakemake(work, "-n", "--cores", "1", *SMOKE).stdout.count("Job stats") == 0
 
 

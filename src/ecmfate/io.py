@@ -13,7 +13,8 @@ Layout (format ``ecmfate-tissue/1``)::
          energy, max_overlap, max_link_error, relax_iterations (and possibly more)
 
 A file is built in memory (HDF5 core driver), written to a temporary name in the target
-folder (``.<name>.<pid>@<host>.tmp``) and renamed into place once complete, so an interrupted
+folder (``.<name>.<pid>@<host>.tmp``, :func:`temp_path`: the one scheme of every atomic writer of
+ecmfate, figures and tables included) and renamed into place once complete, so an interrupted
 job never leaves a file that looks finished; a temporary file left by a process killed in the
 milliseconds of that write is removed by the next write to the same target (or the next
 :func:`check_writable`) on the same host once its process is gone. Datasets are written without
@@ -29,13 +30,14 @@ from __future__ import annotations
 import json
 import os
 import platform
+import re
 import socket
 import subprocess
 import sys
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Iterable, Mapping
+from typing import Iterable, Mapping, NamedTuple
 
 import numpy as np
 
@@ -45,6 +47,7 @@ from .state import PHASES, Tissue
 __all__ = [
     "FORMAT", "FileFormatError", "Run", "write_run", "read_run", "read_params", "read_snapshot",
     "snapshot_count", "provenance", "check_writable", "write_bytes_atomic", "TIMESERIES_COLUMNS",
+    "temp_path", "parse_temp_name", "is_temp_name", "sweep_stale_temps", "TempName", "TEMP_KINDS",
 ]
 
 FORMAT_NAME = "ecmfate-tissue"
@@ -122,10 +125,48 @@ def _host() -> str:
     return socket.gethostname().replace("/", "_") or "localhost"
 
 
-def _temp_name(path: Path, kind: str = "tmp") -> Path:
-    """``.<name>.<pid>@<host>.<kind>`` next to ``path``: the owner of a temporary file can be told
-    from its name, so that one left by a killed process can be removed safely later."""
-    return path.with_name(f".{path.name}.{os.getpid()}@{_host()}.{kind}")
+#: the kinds of temporary file: "tmp" (a file being written), "probe" (check_writable's test file)
+TEMP_KINDS = ("tmp", "probe")
+_TEMP_RE = re.compile(r"^\.(?P<target>.+)\.(?P<pid>[0-9]+)@(?P<host>[^@/]+?)\.(?P<kind>tmp|probe)"
+                      r"(?:\.(?P<ext>[A-Za-z0-9]{1,8}))?$")
+
+
+class TempName(NamedTuple):
+    """What the name of a temporary file says: the target's file name, the writer's pid and host."""
+
+    target: str
+    pid: int
+    host: str
+    kind: str
+
+
+def temp_path(path: str | os.PathLike, kind: str = "tmp", ext: str = "") -> Path:
+    """The temporary name of every atomic writer of ecmfate (HDF5, CSV, text, figures, videos):
+    ``.<name>.<pid>@<host>.<kind>`` next to ``path``, with ``.<ext>`` appended when given (for
+    writers that infer the format from the extension, e.g. ffmpeg). The owner of a temporary file
+    can be told from its name, so that one left by a killed process can be removed safely later
+    (:func:`sweep_stale_temps`); :func:`parse_temp_name` reads such a name back."""
+    path = Path(path)
+    if kind not in TEMP_KINDS:
+        raise ValueError(f"unknown temporary-file kind {kind!r}; expected one of {TEMP_KINDS}")
+    ext = ext.lstrip(".")
+    name = f".{path.name}.{os.getpid()}@{_host()}.{kind}" + (f".{ext}" if ext else "")
+    if parse_temp_name(name) is None or parse_temp_name(name).target != path.name:
+        raise ValueError(f"cannot make a temporary name for {str(path)!r} (extension {ext!r})")
+    return path.with_name(name)
+
+
+def parse_temp_name(name: str) -> TempName | None:
+    """The :class:`TempName` of a name made by :func:`temp_path`, or None for any other name."""
+    m = _TEMP_RE.match(os.path.basename(str(name)))
+    if m is None:
+        return None
+    return TempName(m["target"], int(m["pid"]), m["host"], m["kind"])
+
+
+def is_temp_name(name: str) -> bool:
+    """True for a name made by :func:`temp_path` (any target, pid or host)."""
+    return parse_temp_name(name) is not None
 
 
 def _pid_alive(pid: int) -> bool:
@@ -138,32 +179,30 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
-def _sweep_stale_temps(path: Path) -> list[Path]:
-    """Remove temporary files of ``path`` (see :func:`_temp_name`) whose writer, a process on this
-    host, is gone (killed -9 while writing). Files of other hosts (shared file systems) and of
-    live processes are left alone. Returns the removed paths."""
-    prefix = f".{path.name}."
+def sweep_stale_temps(path: str | os.PathLike) -> list[Path]:
+    """Remove the temporary files of ``path`` (named by :func:`temp_path`, any kind or extension)
+    whose writer, a process on this host, is gone (killed -9 while writing). Files of other
+    hosts (shared file systems) and of live processes are left alone. Every atomic writer calls
+    it before writing ``path``. Returns the removed paths."""
+    path = Path(path)
     host = _host()
     removed = []
     try:
-        entries = list(os.scandir(path.parent))
+        entries = list(os.scandir(path.parent if str(path.parent) else "."))
     except OSError:
         return removed
     for entry in entries:
-        name = entry.name
-        if not name.startswith(prefix):
+        owner = parse_temp_name(entry.name)
+        if owner is None or owner.target != path.name or owner.host != host:
             continue
-        owner, _, kind = name[len(prefix):].rpartition(".")
-        pid, _, owner_host = owner.partition("@")
-        if kind not in ("tmp", "probe") or not pid.isdigit() or owner_host != host:
-            continue
-        if int(pid) != os.getpid() and not _pid_alive(int(pid)):
+        if owner.pid != os.getpid() and not _pid_alive(owner.pid):
             try:
                 os.unlink(entry.path)
                 removed.append(Path(entry.path))
             except OSError:
                 pass
     return removed
+
 
 
 def _describe_os_error(exc: OSError) -> str:
@@ -189,8 +228,8 @@ def check_writable(path: str | os.PathLike) -> Path:
         raise OSError(f"output folder {str(folder)!r} is not a directory")
     if path.is_dir():
         raise OSError(f"output path {str(path)!r} is a directory")
-    _sweep_stale_temps(path)
-    probe = _temp_name(path, "probe")
+    sweep_stale_temps(path)
+    probe = temp_path(path, "probe")
     try:
         fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
         os.close(fd)
@@ -205,8 +244,8 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> Path:
     (``.<name>.<pid>@<host>.tmp``, fsynced) renamed into place; on any failure (disk full, ...)
     the temporary file is removed and ``path`` is untouched. Permissions: 0666 less the umask."""
     path = Path(path)
-    _sweep_stale_temps(path)
-    tmp = _temp_name(path)
+    sweep_stale_temps(path)
+    tmp = temp_path(path)
     try:
         fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666)
         try:

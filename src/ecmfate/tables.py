@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Mapping, Sequence
@@ -66,17 +65,23 @@ def _default_mode() -> int:
 
 
 @contextmanager
-def atomic_output(path, suffix: str = ".tmp"):
-    """Context manager yielding a temporary path in ``path``'s folder (created if needed); on
-    success the temporary file gets the usual permissions (0666 less the umask, not mkstemp's
-    0600) and is renamed to ``path``; on failure it is removed. ``suffix`` ends the temporary
-    name (give ".tmp.mp4" where a writer infers the format from the extension)."""
+def atomic_output(path, ext: str = ""):
+    """Context manager yielding a temporary path in ``path``'s folder (created if needed), named by
+    :func:`ecmfate.io.temp_path` (``.<name>.<pid>@<host>.tmp[.<ext>]``, the scheme that
+    :func:`ecmfate.io.sweep_stale_temps` and the tests know; give ``ext`` where a writer infers the
+    format from the extension). Stale temporary files of ``path`` left by killed writers are
+    removed first. On success the temporary file gets the usual permissions (0666 less the umask)
+    and is renamed to ``path``; on failure it is removed."""
+    from .io import sweep_stale_temps, temp_path
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
+    sweep_stale_temps(path)
+    tmp = temp_path(path, ext=ext)
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666)
     os.close(fd)
     try:
-        yield Path(tmp)
+        yield tmp
         os.chmod(tmp, _default_mode())
         os.replace(tmp, path)
     except BaseException:

@@ -111,7 +111,7 @@ def save(fig, stem, formats: Sequence[str] = ("pdf", "png"), dpi: float | None =
     for ext in formats:
         target = stem.parent / f"{stem.name}.{ext}"
         meta = {"CreationDate": None} if ext == "pdf" else ({"Software": None} if ext == "png" else None)
-        with atomic_output(target, suffix=f".tmp.{ext}") as tmp:
+        with atomic_output(target, ext=ext) as tmp:
             fig.savefig(tmp, format=ext, dpi=dpi, metadata=meta)
         written.append(target)
     return written

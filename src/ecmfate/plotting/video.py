@@ -111,7 +111,7 @@ def render_video(pre: Tissue, frames: Sequence[Tissue], upsilon_t, params: Param
     fig, (_, ax_rec, ax_u) = video_figure(pre, params, (t, u), title=title)
     (line,) = ax_u.plot([], [], color="k", lw=1.6)
     (dot,) = ax_u.plot([], [], "o", color=COLOURS["cell"], ms=5)
-    with atomic_output(path, suffix=f".tmp{path.suffix or '.mp4'}") as tmp:
+    with atomic_output(path, ext=path.suffix or ".mp4") as tmp:
         with mpl.rc_context({"animation.ffmpeg_path": exe, "savefig.bbox": "standard"}):
             # codec "h264" (ffmpeg's libx264): matplotlib then rounds the frame to even pixel sizes
             # and asks for yuv420p, both needed by H.264 players
