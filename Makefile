@@ -5,6 +5,9 @@ PYTHON ?= python3
 VENV   ?= .venv
 BIN     = $(VENV)/bin
 CORES  ?= 2
+# `make figures CONFIG=config/smoke.yaml` runs another config (default: the Snakefile's config/config.yaml)
+CONFIG ?=
+SMK_CONFIG = $(if $(CONFIG),--configfile $(CONFIG),)
 export NUMBA_CACHE_DIR ?= $(CURDIR)/.numba_cache
 export MPLBACKEND = Agg
 
@@ -13,14 +16,14 @@ export MPLBACKEND = Agg
 $(BIN)/ecmfate: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[test,video,report]'
+	$(BIN)/python -m pip install --quiet -e '.[test]'
 	touch $@
 
 venv: $(BIN)/ecmfate
 
 figures: venv
-	$(BIN)/snakemake --cores $(CORES)
-	$(BIN)/snakemake --cores $(CORES) --report results/report.html
+	$(BIN)/snakemake --cores $(CORES) $(SMK_CONFIG)
+	$(BIN)/snakemake --cores $(CORES) $(SMK_CONFIG) --report results/report.html
 
 test: venv
 	$(BIN)/python -m pytest -q

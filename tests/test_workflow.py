@@ -6,14 +6,25 @@ copy of the repository's tracked files, and the rerun checks are dry runs on tha
 
 import os
 import re
+import subprocess
 import time
+from pathlib import Path
 
 import h5py
 import pandas as pd
 import pytest
 
 pytest.register_assert_rewrite("workflow_helpers")
-from workflow_helpers import ROOT, SMOKE, expected_outputs, planned_jobs, snakemake  # noqa: E402
+from workflow_helpers import (  # noqa: E402
+    ROOT,
+    SMOKE,
+    clean_copy,
+    env,
+    expected_outputs,
+    planned_jobs,
+    run_logged,
+    snakemake,
+)
 
 pytest_plugins = ["workflow_helpers"]  # the session fixture smoke_run, shared with test_reliability.py
 
@@ -28,9 +39,22 @@ def test_paper_config_dag():
     jobs = planned_jobs(ROOT, "--forceall")
     assert jobs["reconstruct"] == 3 * 3 * 6 * 2 * 3
     assert jobs["homeostasis"] == 3 * 3 and jobs["injure"] == 9
-    assert jobs["quantify"] == 324 and jobs["upsilon_table"] == 1 and jobs["warm_numba_cache"] == 1
+    # each reconstruction job also writes its quantifiers; the videos reuse the grid runs' files
+    assert "quantify" not in jobs and "reconstruct_video" not in jobs
+    assert jobs["upsilon_table"] == 1 and jobs["warm_numba_cache"] == 1
     assert jobs["fig_snapshots"] == 2 and jobs["fig_upsilon"] == 4 and jobs["fig_appendix"] == 3
-    assert jobs["video"] == 4 and jobs["reconstruct_video"] == 4
+    assert jobs["video"] == 4
+
+
+def test_video_runs_are_grid_runs_with_more_snapshots():
+    """A video's grid point keeps a snapshot every video_snapshot_every t_ref (an output-only
+    setting), the other grid points do not; no extra simulation runs for the videos."""
+    out = snakemake(ROOT, "-n", "-p", "--cores", "2", "--forceall").stdout
+    cmds = [c for c in re.findall(r"^.* -m ecmfate reconstruct .*$", out, re.M)]
+    assert len(cmds) == 324
+    video = [c for c in cmds if "--set snapshot_every=1" in c]
+    assert len(video) == 4
+    assert any("nuf~0.25_Pf~0.2_nuD~0.5/seed~1.h5" in c and "regular" in c for c in video)
 
 
 def test_readme_figure_list_matches_rules():
@@ -60,6 +84,12 @@ def test_smoke_workflow_produces_every_output(smoke_run):
         elif p.suffix == ".pdf":
             assert p.read_bytes()[:5] == b"%PDF-"
     assert elapsed < 300, f"smoke workflow took {elapsed:.0f} s (target: <= 300 s on 2 cores)"
+    # every reconstruction's quantifier CSV has the rows of every snapshot of its HDF5 file, both regions
+    rec = work / "results/reconstruction/regular/nuf~2_Pf~0.5_nuD~0.5/seed~1.h5"
+    with h5py.File(rec) as h:
+        n_snap = len(h["snapshots"])
+    q = pd.read_csv(work / "results/quantifiers/regular/nuf~2_Pf~0.5_nuD~0.5/seed~1.csv")
+    assert len(q) == 2 * n_snap and set(q.region) == {"wound", "domain"}
     # every simulation log shows progress lines (simulated time and ETA)
     log = (work / "logs/reconstruction/regular/nuf~2_Pf~0.5_nuD~0.5/seed~1.log").read_text()
     assert "t_ref" in log and "finished" in log
@@ -69,10 +99,21 @@ def test_smoke_workflow_produces_every_output(smoke_run):
 
 
 @pytest.mark.slow
+def test_readme_make_figures_needs_nothing_on_path(smoke_run):
+    """`make figures` (the README's first command) ran in a clean copy with no virtualenv on PATH:
+    it built the copy's own .venv from pyproject.toml and every rule found the package."""
+    work, _, log = smoke_run
+    assert (work / ".venv/bin/python").is_file()
+    assert "command not found" not in log and "No module named" not in log
+    # the environment it ran in had no virtualenv on PATH (what a new user's shell has)
+    assert not [e for e in env()["PATH"].split(os.pathsep) if e and (Path(e).parent / "pyvenv.cfg").is_file()]
+    assert "VIRTUAL_ENV" not in env()
+
+
+@pytest.mark.slow
 def test_smoke_report(smoke_run):
-    """`snakemake --report` builds the HTML report with every figure and caption."""
+    """`make figures` also wrote the HTML report (`snakemake --report`) with every figure and caption."""
     work, _, _ = smoke_run
-    snakemake(work, "--cores", "2", *SMOKE, "--report", "results/report.html")
     html = (work / "results/report.html").read_text(errors="replace")
     assert len(html) > 100_000
     for name in ("fig1_model", "fig3_regular", "fig5_upsilon_regular", "fig8_upsilon_nuD1", "figA3_psi",
@@ -93,9 +134,9 @@ def test_rerun_new_grid_point_runs_only_new_simulations(smoke_run):
     extra.write_text("grid:\n  tissue: [regular, moderate, dynamic]\n  nu_f: [0.25, 2]\n"
                      "  P_f: [0.2, 0.5, 0.3]\n  nu_D: [0.5, 1]\n")
     jobs = planned_jobs(work, *SMOKE, "extra.yaml")
-    assert jobs.get("reconstruct") == 3 * 2 * 2 and jobs.get("quantify") == 12
+    assert jobs.get("reconstruct") == 3 * 2 * 2
     assert "homeostasis" not in jobs and "injure" not in jobs and "warm_numba_cache" not in jobs
-    assert "reconstruct_video" not in jobs and "video" not in jobs and "fig_snapshots" not in jobs
+    assert "video" not in jobs and "fig_snapshots" not in jobs
     assert "fig_appendix" not in jobs
     # Table 1 lists the grid values, so it is one of the aggregates that a new grid point updates
     assert jobs.get("table1", 1) == 1
@@ -122,13 +163,36 @@ def test_rerun_plot_edit_reruns_only_figures(smoke_run):
 @pytest.mark.slow
 def test_rerun_model_parameter_reruns_dependants(smoke_run):
     work, _, _ = smoke_run
+    # a quantifier setting reruns the reconstruction jobs (they write the quantifiers), never the homeostasis
     (work / "quant.yaml").write_text("model:\n  E0: 0.5\n")
     jobs = planned_jobs(work, *SMOKE, "quant.yaml")
-    assert "reconstruct" not in jobs and "homeostasis" not in jobs
-    assert jobs.get("quantify") == 24 and jobs.get("upsilon_table") == 1
+    assert "homeostasis" not in jobs and "injure" not in jobs
+    assert jobs.get("reconstruct") == 24 and jobs.get("upsilon_table") == 1
     (work / "rec.yaml").write_text("model:\n  nu_R: 10.0\n")
     jobs = planned_jobs(work, *SMOKE, "rec.yaml")
-    assert "homeostasis" not in jobs and jobs.get("reconstruct") == 24 and jobs.get("reconstruct_video") == 4
+    assert "homeostasis" not in jobs and jobs.get("reconstruct") == 24 and jobs.get("video") == 4
     (work / "hom.yaml").write_text("model:\n  c1: 4.0\n")
     jobs = planned_jobs(work, *SMOKE, "hom.yaml")
     assert jobs.get("homeostasis") == 3 and jobs.get("reconstruct") == 24
+
+
+@pytest.mark.slow
+def test_pip_install_then_snakemake_without_path(tmp_path):
+    """`pip install .` (not editable) into a new virtualenv, then that venv's bin/snakemake on the
+    smoke config, from a clean copy with no virtualenv on PATH: every rule runs the installed package."""
+    work = clean_copy(tmp_path / "work")
+    venv = tmp_path / "venv"
+    run_logged(["python3", "-m", "venv", str(venv)], tmp_path,
+               tmp_path / "venv.log")
+    run_logged([str(venv / "bin/python"), "-m", "pip", "install", "--quiet", "."], work, tmp_path / "pip.log")
+    snake = venv / "bin/snakemake"
+    run_logged([str(snake), "--cores", "2", *SMOKE], work, tmp_path / "snakemake.log",
+               NUMBA_CACHE_DIR=str(work / ".numba_cache"))
+    missing = [f for f in expected_outputs(work) if not (work / f).is_file()]
+    assert not missing, missing
+    # the jobs ran the installed copy of the package, not this checkout's sources
+    log = (tmp_path / "snakemake.log").read_text()
+    assert "command not found" not in log
+    import_check = subprocess.run([str(venv / "bin/python"), "-c", "import ecmfate; print(ecmfate.__file__)"],
+                                  capture_output=True, text=True, env=env(), cwd=tmp_path, check=True).stdout
+    assert str(venv) in import_check

@@ -21,10 +21,22 @@ SNAKEMAKE = str(BIN / "snakemake")
 SMOKE = ("--configfile", "config/smoke.yaml")
 
 
+def _is_venv_dir(entry: str) -> bool:
+    return (Path(entry).parent / "pyvenv.cfg").is_file()
+
+
+def user_path() -> str:
+    """The caller's PATH without any virtualenv's bin/ (a new user's shell: nothing of ours on it)."""
+    return os.pathsep.join(e for e in os.environ.get("PATH", "/usr/bin:/bin").split(os.pathsep)
+                           if e and not _is_venv_dir(e))
+
+
 def env(**extra):
-    """The environment of a workflow run: the virtualenv first on PATH, no display."""
-    out = dict(os.environ)
-    out["PATH"] = f"{BIN}{os.pathsep}{out.get('PATH', '')}"
+    """The environment of a workflow or CLI run as a user has it: no virtualenv on PATH or
+    activated (programs are called by their full path, e.g. ``SNAKEMAKE``), no display."""
+    drop = ("VIRTUAL_ENV", "PYTHONPATH", "PYTHONHOME", "MAKEFLAGS", "MAKELEVEL", "MFLAGS", "MAKEOVERRIDES")
+    out = {k: v for k, v in os.environ.items() if k not in drop}
+    out["PATH"] = user_path()
     out["MPLBACKEND"] = "Agg"
     out.update(extra)
     return out
@@ -33,8 +45,13 @@ def env(**extra):
 _env = env  # the name test_workflow.py used
 
 
-def snakemake(workdir, *args, check=True, timeout=900):
-    proc = subprocess.run([SNAKEMAKE, *args], cwd=workdir, env=env(), capture_output=True, text=True,
+def snakemake(workdir, *args, check=True, timeout=900, exe=None):
+    """``snakemake ARGS`` in workdir: the copy's own ``.venv/bin/snakemake`` when it has one (made by
+    ``make figures``), else this interpreter's; ``exe`` picks another."""
+    if exe is None:
+        own = Path(workdir) / ".venv" / "bin" / "snakemake"
+        exe = str(own) if own.is_file() else SNAKEMAKE
+    proc = subprocess.run([exe, *args], cwd=workdir, env=env(), capture_output=True, text=True,
                           timeout=timeout)
     if check and proc.returncode != 0:
         raise AssertionError(f"snakemake {' '.join(args)} failed ({proc.returncode}):\n{proc.stdout[-4000:]}\n"
@@ -104,12 +121,34 @@ def expected_outputs(workdir=None):
     return files
 
 
+def run_logged(cmd, cwd, log: Path, timeout=1800, **env_extra):
+    """Run ``cmd`` in cwd with the user environment :func:`env`, output to ``log``; raise with
+    the log's tail on failure. Returns seconds taken."""
+    t0 = time.monotonic()
+    with open(log, "w") as fh:
+        proc = subprocess.run(cmd, cwd=cwd, env=env(**env_extra), stdout=fh, stderr=subprocess.STDOUT,
+                              timeout=timeout)
+    elapsed = time.monotonic() - t0
+    if proc.returncode != 0:
+        raise AssertionError(f"{' '.join(map(str, cmd))} failed ({proc.returncode}) after {elapsed:.0f} s:\n"
+                             f"{log.read_text(errors='replace')[-8000:]}")
+    return elapsed
+
+
 @pytest.fixture(scope="session")
 def smoke_run(tmp_path_factory):
-    """The smoke workflow, uninterrupted, `--cores 2`, in a clean copy: (workdir, seconds, process)."""
+    """The README's first command, literally, on the smoke config: ``make figures
+    CONFIG=config/smoke.yaml`` in a clean copy (what a fresh clone holds), with a PATH that holds no
+    virtualenv; it builds the copy's own .venv from pyproject.toml, runs ``snakemake --cores 2`` with
+    a cold numba cache, and writes the report. Returns (workdir, seconds of the workflow, log text);
+    the venv build's time is left out of the seconds (it is in ``make_figures_seconds.txt``)."""
     work = clean_copy(tmp_path_factory.mktemp("smoke"))
-    t0 = time.monotonic()
-    proc = snakemake(work, "--cores", "2", *SMOKE)
-    elapsed = time.monotonic() - t0
+    log = work / "make_figures.log"
+    total = run_logged(["make", "figures", "CONFIG=config/smoke.yaml"], work, log,
+                       NUMBA_CACHE_DIR=str(work / ".numba_cache"))
+    text = log.read_text(errors="replace")
+    m = re.search(r"Elapsed time: (?:(\d+):)?(\d+):(\d+(?:\.\d+)?)", text)  # the first, of the workflow
+    elapsed = (int(m.group(1) or 0) * 3600 + int(m.group(2)) * 60 + float(m.group(3))) if m else total
     (work / "smoke_elapsed.txt").write_text(f"{elapsed:.1f}\n")
-    return work, elapsed, proc
+    (work / "make_figures_seconds.txt").write_text(f"{total:.1f}\n")
+    return work, elapsed, text

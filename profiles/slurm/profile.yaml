@@ -24,10 +24,10 @@ show-failed-logs: true
 # to use sacct.
 slurm-status-command: squeue
 slurm-init-seconds-before-status-checks: 5
-# The fan-outs go as array jobs: the jobs of one rule that become ready together (the 8 (smoke)
-# or 36 (paper) reconstructions of one tissue and seed once it is injured; quantifications that
-# become ready together) are one sbatch call each.
-slurm-array-jobs: reconstruct,quantify
+# The fan-out goes as array jobs: the reconstructions that become ready together (the 8 (smoke)
+# or 36 (paper) of one tissue and seed once it is injured; each also writes its quantifiers) are
+# one sbatch call.
+slurm-array-jobs: reconstruct
 slurm-partition-config: profiles/slurm/partitions.yaml
 default-resources:
   mem_mb: 1000
@@ -41,11 +41,7 @@ set-resources:
   homeostasis: {runtime: 30, mem_mb: 1000}
   injure: {runtime: 5, mem_mb: 500}
   reconstruct: {runtime: 60, mem_mb: 1000}
-  reconstruct_video: {runtime: 60, mem_mb: 2000}
-  quantify: {runtime: 10, mem_mb: 1000}
-  quantify_video: {runtime: 10, mem_mb: 1000}
   video: {runtime: 30, mem_mb: 2000}
 set-threads:
   homeostasis: 1
   reconstruct: 1
-  reconstruct_video: 1

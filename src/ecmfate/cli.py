@@ -141,21 +141,48 @@ def _cmd_reconstruct(args):
     params = _params(file_params, args.set, nu_f=args.nu_f, P_f=args.P_f, nu_D=args.nu_D)
     _check_steps(params, "t_reconstruction")
     io.check_writable(args.output)
+    if args.quantify is not None:
+        io.check_writable(args.quantify)
     run = protocols.reconstruct(pre, tissue, params, args.seed, progress=True)
     io.write_run(args.output, params, run.snapshots, run.timeseries,
                  io.provenance(seed=args.seed, source=str(args.input)))
+    if args.quantify is not None:
+        _write_quantifiers(run.snapshots, params, args.quantify)
+
+
+def _write_quantifiers(snapshots, params, path):
+    """The quantifier CSV of ``snapshots`` (what ``ecmfate quantify`` writes), atomically."""
+    from . import io, quantifiers
+
+    table = quantifiers.quantify_snapshots(snapshots, params)
+    io.write_bytes_atomic(path, table.to_csv(index=False, na_rep="").encode())
 
 
 def _cmd_quantify(args):
-    from . import io, quantifiers
+    from . import io
 
     run = io.read_run(args.input)
     if not run.snapshots:
         raise CLIError(f"{args.input}: the file holds no snapshots")
     params = _params(run.params, args.set)
     io.check_writable(args.output)
-    table = quantifiers.quantify_snapshots(run.snapshots, params)
-    io.write_bytes_atomic(args.output, table.to_csv(index=False, na_rep="").encode())
+    _write_quantifiers(run.snapshots, params, args.output)
+
+
+def _cmd_diagnose(args):
+    """The diagnostic figure of one run (wound and intact bands over time, nu_a(X) maps)."""
+    from . import io
+    from .plotting.diagnostics import diagnostic_figure
+    from .plotting.style import save
+
+    run = io.read_run(args.input)
+    params = _params(run.params, args.set)
+    suffix = args.output.suffix.lstrip(".").lower()
+    if suffix not in ("png", "pdf", "svg"):
+        raise CLIError(f"--output must end in .png, .pdf or .svg, got {args.output.name!r}")
+    io.check_writable(args.output)
+    fig = diagnostic_figure(run.timeseries, run.snapshots, params, title=args.title or str(args.input))
+    save(fig, args.output, formats=(suffix,))
 
 
 def _cmd_warmup(args):
@@ -227,6 +254,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--nu-f", type=float, dest="nu_f", help="fibre insemination frequency nu_f*")
     p.add_argument("--P-f", type=float, dest="P_f", help="linking probability of new fibres P_f")
     p.add_argument("--nu-D", type=float, dest="nu_D", help="signal death frequency nu_D*")
+    p.add_argument("--quantify", type=Path, default=None, metavar="CSV",
+                   help="also write the quantifiers of every snapshot (as 'ecmfate quantify' would) to CSV")
     _add_common(p, seed=True)
     p.set_defaults(func=_cmd_reconstruct)
 
@@ -239,6 +268,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True, type=Path, help="output CSV file")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="override a parameter")
     p.set_defaults(func=_cmd_quantify)
+
+    p = sub.add_parser("diagnose", help="diagnostic figure of a run: wound and intact bands over time, "
+                       "nu_a(X) and its factors at the end of the homeostasis")
+    p.add_argument("input", type=Path, help="a homeostasis or reconstruction file")
+    p.add_argument("-o", "--output", required=True, type=Path, help="output figure (.png, .pdf or .svg)")
+    p.add_argument("--title", default="", help="figure title (default: the input path)")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="override a parameter")
+    p.set_defaults(func=_cmd_diagnose)
 
     p = sub.add_parser("check-config", help="check workflow config files (file and line for every problem)")
     p.add_argument("files", nargs="*", type=Path,

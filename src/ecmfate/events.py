@@ -75,6 +75,15 @@ def _pair_keys(pairs: np.ndarray, n: int) -> np.ndarray:
     return pairs[:, 0].astype(np.int64) * max(n, 1) + pairs[:, 1].astype(np.int64)
 
 
+def _is_member(keys: np.ndarray, table: np.ndarray) -> np.ndarray:
+    """``np.isin(keys, table)`` by binary search in the sorted table (table small, keys many)."""
+    table = np.sort(table)
+    if len(table) == 0:
+        return np.zeros(len(keys), bool)
+    idx = np.minimum(np.searchsorted(table, keys), len(table) - 1)
+    return table[idx] == keys
+
+
 def update_links(tissue: Tissue, params: Params, rng: np.random.Generator):
     """Unlink and link fibre pairs (paper sec. 2 (iii); model-notes sec. 6).
 
@@ -98,7 +107,7 @@ def update_links(tissue: Tissue, params: Params, rng: np.random.Generator):
     cand, s, t = crossing_pairs(wrap_positions(tissue.Y, tissue.box_length), tissue.theta, params.L_f,
                                 tissue.box_length)
     linked_keys = _pair_keys(tissue.pairs, n_f) if params.relink_same_step else old_keys
-    free = ~np.isin(_pair_keys(cand, n_f), linked_keys)
+    free = ~_is_member(_pair_keys(cand, n_f), linked_keys)
     cand, s, t = cand[free], s[free], t[free]
     formed = rng.random(len(cand)) < p_l
     if formed.any():

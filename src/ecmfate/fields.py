@@ -41,7 +41,8 @@ from .state import Tissue
 __all__ = [
     "psi", "inverse_gradient_length", "pic_deposit", "pic_deposit_reference", "grid_gradient",
     "interpolate", "interpolate_reference", "Fields", "compute_fields", "FieldValues",
-    "nu_a_values", "nu_f_values", "nu_R_values", "nu_a", "nu_f", "nu_R",
+    "nu_a_values", "nu_f_values", "nu_R_values", "nu_a", "nu_f", "nu_R", "edge_rate", "edge_rate_reference",
+    "nu_a_factors", "gaussian_smooth", "gaussian_smooth_reference", "cell_fields",
 ]
 
 
@@ -276,11 +277,61 @@ def compute_fields(tissue: Tissue, params: Params) -> Fields:
 
 
 # ------------------------------------------------------------------ rates
+def nu_a_factors(rho, rho_l, rho_R, params: Params):
+    """The three gating factors of nu_a(X): (psi((1 - 2 rho_l/rho_s)/h_s), psi((1 - 2 rho_R/rho_s)/h_s),
+    psi((2 rho/rho_s - 1)/h_s)), i.e. (not too many links, no injury signal, enough agents)."""
+    rs, hs = params.rho_s, params.h_s
+    return (psi((1.0 - 2.0 * np.asarray(rho_l) / rs) / hs), psi((1.0 - 2.0 * np.asarray(rho_R) / rs) / hs),
+            psi((2.0 * np.asarray(rho) / rs - 1.0) / hs))
+
+
 def nu_a_values(rho, rho_l, rho_R, params: Params) -> np.ndarray:
     """nu_a = nu_a* psi((1 - 2 rho_l/rho_s)/h_s) psi((1 - 2 rho_R/rho_s)/h_s) psi((2 rho/rho_s - 1)/h_s)."""
-    rs, hs = params.rho_s, params.h_s
-    return (params.nu_a * psi((1.0 - 2.0 * np.asarray(rho_l) / rs) / hs)
-            * psi((1.0 - 2.0 * np.asarray(rho_R) / rs) / hs) * psi((2.0 * np.asarray(rho) / rs - 1.0) / hs))
+    f_l, f_R, f_rho = nu_a_factors(rho, rho_l, rho_R, params)
+    return params.nu_a * f_l * f_R * f_rho
+
+
+def gaussian_smooth(grid: np.ndarray, length: float, box_length: float) -> np.ndarray:
+    """Periodic Gaussian smoothing exp(-|x|^2 / (2 l^2)) / (2 pi l^2) of a nodal field (by FFT);
+    keeps the integral (sum times dx dy). ``length`` 0 returns the grid unchanged."""
+    grid = np.asarray(grid, float)
+    if length <= 0:
+        return grid
+    n = grid.shape[0]
+    k = 2.0 * np.pi * np.fft.fftfreq(n, d=box_length / n)
+    kernel = np.exp(-0.5 * length**2 * (k[:, None] ** 2 + k[None, :] ** 2))
+    return np.fft.ifft2(np.fft.fft2(grid) * kernel).real
+
+
+def gaussian_smooth_reference(grid: np.ndarray, length: float, box_length: float) -> np.ndarray:
+    """Slow twin of :func:`gaussian_smooth`: direct periodic convolution with the sampled Gaussian
+    (summed over the nearest periodic images), normalised to keep the integral."""
+    grid = np.asarray(grid, float)
+    if length <= 0:
+        return grid
+    n = grid.shape[0]
+    dx = box_length / n
+    d = np.arange(n) * dx
+    d = np.minimum(d, box_length - d)  # periodic distance of node offsets
+    w1 = sum(np.exp(-0.5 * ((d + m * box_length) / length) ** 2) for m in (-2, -1, 0, 1, 2))
+    w1 = w1 / w1.sum()
+    out = np.zeros_like(grid)
+    for a in range(n):
+        for b in range(n):
+            out += grid[a, b] * np.outer(np.roll(w1, a), np.roll(w1, b))
+    return out
+
+
+def cell_fields(fields: Fields, params: Params) -> Fields:
+    """The fields nu_a(X) reads: the PIC fields, or with ``density_smoothing_length`` > 0 their
+    Gaussian smoothing over that length (gradient recomputed). nu_f and nu_R always read the PIC fields."""
+    ls = params.density_smoothing_length
+    if ls <= 0:
+        return fields
+    L = fields.box_length
+    rho = gaussian_smooth(fields.rho, ls, L)
+    gx, gy = grid_gradient(rho, L)
+    return Fields(rho, gaussian_smooth(fields.rho_l, ls, L), gaussian_smooth(fields.rho_R, ls, L), gx, gy, L)
 
 
 def _edge_factor(rho, grad_norm, params: Params):
@@ -300,18 +351,66 @@ def nu_R_values(rho, grad_norm, params: Params) -> np.ndarray:
 
 
 def nu_a(fields: Fields, X, params: Params) -> np.ndarray:
-    """Cell insemination rate nu_a(X) at points X (N, 2)."""
-    v = fields.at(X)
+    """Cell insemination rate nu_a(X) at points X (N, 2) (from :func:`cell_fields` of ``fields``)."""
+    v = cell_fields(fields, params).at(X)
     return nu_a_values(v.rho, v.rho_l, v.rho_R, params)
+
+
+@njit(cache=True)
+def _edge_rate_kernel(rho, gx, gy, points, L, nu_star, rho0, L_c0, h_s, rho_s, out):
+    """Fused bilinear interpolation of rho and grad rho at each point and the edge rate
+    nu* psi((L_c0 g - 1)/h_s) psi((1 - rho/rho_s)/h_s), psi(z) = 1/(1 + exp(-2 z))."""
+    n = rho.shape[0]
+    half = 0.5 * L
+    dx = L / n
+    for p in range(points.shape[0]):
+        fx = (points[p, 0] + half) / dx
+        fy = (points[p, 1] + half) / dx
+        i0 = int(np.floor(fx))
+        j0 = int(np.floor(fy))
+        ax = fx - i0
+        ay = fy - j0
+        i0 = i0 % n
+        j0 = j0 % n
+        i1 = (i0 + 1) % n
+        j1 = (j0 + 1) % n
+        w00 = (1.0 - ax) * (1.0 - ay)
+        w10 = ax * (1.0 - ay)
+        w11 = ax * ay
+        w01 = (1.0 - ax) * ay
+        r = w00 * rho[i0, j0] + w10 * rho[i1, j0] + w11 * rho[i1, j1] + w01 * rho[i0, j1]
+        vx = w00 * gx[i0, j0] + w10 * gx[i1, j0] + w11 * gx[i1, j1] + w01 * gx[i0, j1]
+        vy = w00 * gy[i0, j0] + w10 * gy[i1, j0] + w11 * gy[i1, j1] + w01 * gy[i0, j1]
+        g = np.sqrt(vx * vx + vy * vy) / (r + rho0)
+        z1 = (L_c0 * g - 1.0) / h_s
+        z2 = (1.0 - r / rho_s) / h_s
+        out[p] = nu_star / ((1.0 + np.exp(-2.0 * z1)) * (1.0 + np.exp(-2.0 * z2)))
+
+
+def edge_rate(fields: Fields, X, nu_star: float, params: Params) -> np.ndarray:
+    """nu* psi((L_c0 g(rho, grad rho) - 1)/h_s) psi((1 - rho/rho_s)/h_s) at points X (N, 2): the
+    law shared by nu_f and nu_R (paper, "Fiber insemination"), as one fused numba kernel (the
+    signals' refined sampling evaluates it at ~10^4 points per step). Twin: :func:`edge_rate_reference`."""
+    P = _as_points(X)
+    out = np.empty(len(P))
+    if len(P):
+        _edge_rate_kernel(np.ascontiguousarray(fields.rho), np.ascontiguousarray(fields.grad_x),
+                          np.ascontiguousarray(fields.grad_y), P, float(fields.box_length), float(nu_star),
+                          float(params.rho0), float(params.L_c0), float(params.h_s), float(params.rho_s), out)
+    return out
+
+
+def edge_rate_reference(fields: Fields, X, nu_star: float, params: Params) -> np.ndarray:
+    """Slow twin of :func:`edge_rate`: :meth:`Fields.at` then :func:`_edge_factor`."""
+    v = fields.at(X)
+    return nu_star * _edge_factor(v.rho, v.grad_norm, params)
 
 
 def nu_f(fields: Fields, X, params: Params) -> np.ndarray:
     """Fibre (diamond) insemination rate nu_f(X) at points X (N, 2)."""
-    v = fields.at(X)
-    return nu_f_values(v.rho, v.grad_norm, params)
+    return edge_rate(fields, X, params.nu_f, params)
 
 
 def nu_R(fields: Fields, X, params: Params) -> np.ndarray:
     """Signal insemination rate nu_R(X) at points X (N, 2)."""
-    v = fields.at(X)
-    return nu_R_values(v.rho, v.grad_norm, params)
+    return edge_rate(fields, X, params.nu_R, params)

@@ -51,8 +51,10 @@ def _bin_points(P, L, nb):
 
 @njit(cache=True)
 def _pairs_cells(P, L, cutoff, nb, write, out):
-    """One pass over neighbouring bins. With write=False only counts the pairs."""
+    """One pass over neighbouring bins. Counts every pair and writes the first len(out) of them
+    when ``write`` (so one pass suffices when ``out`` is large enough; see :func:`_collect`)."""
     order, start = _bin_points(P, L, nb)
+    cap = out.shape[0]
     c2 = cutoff * cutoff
     npairs = 0
     for cx in range(nb):
@@ -72,7 +74,7 @@ def _pairs_cells(P, L, cutoff, nb, write, out):
                             ddx = _mi(P[j, 0] - P[i, 0], L)
                             ddy = _mi(P[j, 1] - P[i, 1], L)
                             if ddx * ddx + ddy * ddy <= c2:
-                                if write:
+                                if write and npairs < cap:
                                     out[npairs, 0] = i
                                     out[npairs, 1] = j
                                 npairs += 1
@@ -82,6 +84,7 @@ def _pairs_cells(P, L, cutoff, nb, write, out):
 @njit(cache=True)
 def _cross_cells(A, B, L, cutoff, nb, write, out):
     order, start = _bin_points(B, L, nb)
+    cap = out.shape[0]
     half = 0.5 * L
     c2 = cutoff * cutoff
     npairs = 0
@@ -96,7 +99,7 @@ def _cross_cells(A, B, L, cutoff, nb, write, out):
                     ddx = _mi(B[j, 0] - A[i, 0], L)
                     ddy = _mi(B[j, 1] - A[i, 1], L)
                     if ddx * ddx + ddy * ddy <= c2:
-                        if write:
+                        if write and npairs < cap:
                             out[npairs, 0] = i
                             out[npairs, 1] = j
                         npairs += 1
@@ -106,17 +109,35 @@ def _cross_cells(A, B, L, cutoff, nb, write, out):
 @njit(cache=True)
 def _pairs_brute(P, L, cutoff, write, out):
     c2 = cutoff * cutoff
+    cap = out.shape[0]
     npairs = 0
     for i in range(P.shape[0]):
         for j in range(i + 1, P.shape[0]):
             ddx = _mi(P[j, 0] - P[i, 0], L)
             ddy = _mi(P[j, 1] - P[i, 1], L)
             if ddx * ddx + ddy * ddy <= c2:
-                if write:
+                if write and npairs < cap:
                     out[npairs, 0] = i
                     out[npairs, 1] = j
                 npairs += 1
     return npairs
+
+
+def _collect(kernel, args, expected):
+    """Run a pair kernel ``kernel(*args, write, out)`` once into a buffer of about 1.5x the
+    expected pair count, and once more with the exact size only if that was too small.
+    Returns the (n, 2) pairs in the kernel's order."""
+    out = np.empty((int(1.5 * expected) + 64, 2), np.int64)
+    n = kernel(*args, True, out)
+    if n > len(out):
+        out = np.empty((n, 2), np.int64)
+        kernel(*args, True, out)
+    return out[:n].copy() if n < len(out) else out
+
+
+def _expected_pairs(n_a, n_b, L, cutoff):
+    """Mean number of pairs within ``cutoff`` for n_a x n_b uniform points in the L x L box."""
+    return n_a * n_b * np.pi * cutoff * cutoff / (L * L)
 
 
 def _n_bins(L, cutoff):
@@ -136,16 +157,10 @@ def pairs_within(P: np.ndarray, L: float, cutoff: float) -> np.ndarray:
     _check(L, cutoff)
     P = np.ascontiguousarray(P, np.float64).reshape(-1, 2)
     nb = _n_bins(L, cutoff)
-    dummy = np.empty((0, 2), np.int64)
+    expected = 0.5 * _expected_pairs(len(P), len(P), L, cutoff)
     if nb < 3:
-        n = _pairs_brute(P, L, cutoff, False, dummy)
-        out = np.empty((n, 2), np.int64)
-        _pairs_brute(P, L, cutoff, True, out)
-        return out
-    n = _pairs_cells(P, L, cutoff, nb, False, dummy)
-    out = np.empty((n, 2), np.int64)
-    _pairs_cells(P, L, cutoff, nb, True, out)
-    return out
+        return _collect(_pairs_brute, (P, L, cutoff), expected)
+    return _collect(_pairs_cells, (P, L, cutoff, nb), expected)
 
 
 def cross_pairs_within(A: np.ndarray, B: np.ndarray, L: float, cutoff: float) -> np.ndarray:
@@ -154,14 +169,10 @@ def cross_pairs_within(A: np.ndarray, B: np.ndarray, L: float, cutoff: float) ->
     A = np.ascontiguousarray(A, np.float64).reshape(-1, 2)
     B = np.ascontiguousarray(B, np.float64).reshape(-1, 2)
     nb = max(_n_bins(L, cutoff), 1)
-    dummy = np.empty((0, 2), np.int64)
     if nb < 3:
         # a single bin visited 9 times would duplicate pairs: use one bin and one visit
         return cross_pairs_within_brute(A, B, L, cutoff)
-    n = _cross_cells(A, B, L, cutoff, nb, False, dummy)
-    out = np.empty((n, 2), np.int64)
-    _cross_cells(A, B, L, cutoff, nb, True, out)
-    return out
+    return _collect(_cross_cells, (A, B, L, cutoff, nb), _expected_pairs(len(A), len(B), L, cutoff))
 
 
 def pairs_within_brute(P, L, cutoff):

@@ -118,6 +118,16 @@ class Params:
                                "tangent space of the link constraints", "pure numerics")
     solver_cg_max_iter: int = _d(1000, "cap on CG iterations per linear solve of the link projections",
                                  "pure numerics (safety)")
+    solver_method: str = _d("projected_gradient", "minimiser of relax: 'projected_gradient' (reference) or "
+                            "'lbfgs' (limited-memory BFGS direction on the KKT-reduced gradient, same "
+                            "projections and Armijo test)",
+                            "pure numerics (issue 12); see docs/performance.md for the measured trade-off")
+    solver_residual_rtol: float = _d(0.01, "stop when the relative KKT residual |reduced grad W_delta|_M / "
+                                     "|grad W_delta|_M is below this (ecmfate.mechanics.stationarity)",
+                                     "issue 12 target: stationarity to 1 % of the gradient norm; the "
+                                     "projected-gradient method also keeps its energy-stall test")
+    solver_lbfgs_memory: int = _d(8, "number of (step, gradient change) pairs kept by the 'lbfgs' minimiser",
+                                  "pure numerics: usual L-BFGS range 5-20")
     overlap_tol: float = _d(1e-3, "allowed relative cell overlap (R_i+R_j-|X_i-X_j|)/(R_i+R_j)",
                             "issue 2 default tolerance")
     link_tol: float = _d(1e-3, "allowed link error |Psi_km| / L_f", "issue 2 default tolerance")
@@ -201,6 +211,18 @@ class Params:
                                   "keeps inseminating (648-656 cells after 40 t_ref at paper size); the cap is the "
                                   "model-notes sec. 9.1 fallback, kept after the injury so that both phases share "
                                   "one rule (measured variants in docs/model.md sec. 6)")
+    homeostasis_start: str = _d("inseminate", "how the homeostasis gets its cells: 'inseminate' (none at t = 0, "
+                                "nu_a(X) inseminates them) or 'seeded' (n_cells_target cells of radius R_new at "
+                                "uniform positions at t = 0, growing; nu_a(X) still acts)",
+                                "the paper says only that the tissue is brought to equilibrium before the cut; "
+                                "'inseminate' is the model-notes sec. 9.1 reading; 'seeded' is a calibration "
+                                "variant (issue 14) that gives every cell the same time to grow and organise")
+    density_smoothing_length: float = _d(0.0, "Gaussian smoothing length of the PIC densities rho, rho_l, rho_R "
+                                         "entering nu_a(X) (0: off, the paper's PIC fields)",
+                                         "not in the paper; a calibration variant (issue 14): the 38 x 38 PIC "
+                                         "field is too rough for the mean-field balance at which nu_a(X) alone "
+                                         "would settle near N_a, smoothing over a few box sizes averages the "
+                                         "density over a lobule; off by default (today's model)", symbol="l_s")
     t_reconstruction: float = _p(80.0, "duration of the reconstruction phase after the injury (t_ref)")
     record_every: int = _d(1, "write one time-series row every this many steps", "output size only")
     snapshot_every: float = _d(10.0, "regular snapshot interval (t_ref)", "output size only")
@@ -230,7 +252,7 @@ class Params:
                 raise ParameterError(f"parameter {name!r} must be > 0, got {getattr(self, name)!r}")
         nonneg = ["W0", "W1", "W_ff", "c1", "nu_d", "nu_f", "nu_R", "nu_D", "nu_a", "rho_g", "rho0",
                   "rho_R_star", "d0_sph", "m_sph", "t_homeostasis", "t_reconstruction", "n_fibers",
-                  "overlap_tol", "link_tol", "neighbour_skin", "snapshot_every"]
+                  "overlap_tol", "link_tol", "neighbour_skin", "snapshot_every", "density_smoothing_length"]
         for name in nonneg:
             if not getattr(self, name) >= 0:
                 raise ParameterError(f"parameter {name!r} must be >= 0, got {getattr(self, name)!r}")
@@ -252,6 +274,9 @@ class Params:
         if self.cell_population_cap not in ("always", "homeostasis", "never"):
             raise ParameterError("parameter 'cell_population_cap' must be 'always', 'homeostasis' or 'never', "
                                  f"got {self.cell_population_cap!r}")
+        if self.homeostasis_start not in ("inseminate", "seeded"):
+            raise ParameterError("parameter 'homeostasis_start' must be 'inseminate' or 'seeded', "
+                                 f"got {self.homeostasis_start!r}")
         if self.growth_noise not in ("per_cell", "per_step"):
             raise ParameterError("parameter 'growth_noise' must be 'per_cell' or 'per_step', "
                                  f"got {self.growth_noise!r}")
@@ -342,9 +367,17 @@ class Params:
 
     def physics_json(self) -> str:
         """Canonical JSON of every parameter that can change a trajectory (random streams are
-        keyed on it, so changing only the output cadence keeps the trajectory)."""
-        d = {k: v for k, v in self.to_dict().items() if k not in self.OUTPUT_ONLY}
+        keyed on it, so changing only the output cadence or a quantifier setting keeps the
+        trajectory)."""
+        d = {k: v for k, v in self.to_dict().items() if k not in self.OUTPUT_ONLY and k not in self.QUANTIFIER_ONLY}
+        for k in self.ADDED_OPTIONS:  # at their default they leave today's streams (and trajectories) unchanged
+            if d[k] == _DEFAULTS[k]:
+                del d[k]
         return json.dumps(d, sort_keys=True)
+
+    #: options added after the random streams were fixed: they enter :meth:`physics_json` only
+    #: when they differ from their default, so that adding them changed no trajectory
+    ADDED_OPTIONS = ("homeostasis_start", "density_smoothing_length")
 
     @classmethod
     def names(cls) -> list[str]:
@@ -382,6 +415,9 @@ class Params:
         if not isinstance(values, dict):
             raise ParameterError("parameters JSON must be an object")
         return cls.from_dict(values)
+
+
+_DEFAULTS = {f.name: f.default for f in fields(Params)}
 
 
 def _coerce(f: dataclasses.Field, value: Any) -> Any:

@@ -21,19 +21,44 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
-__all__ = ["Tissue", "PHASES", "wrap_positions", "wrap_angles", "minimal_image"]
+__all__ = ["Tissue", "PHASES", "wrap_positions", "wrap_positions_reference", "wrap_angles", "minimal_image"]
 
 PHASES = ("initial", "homeostasis", "injured", "reconstruction")
 
 
+@njit(cache=True)
+def _wrap_kernel(p, L, out):
+    """Wrap the flat array p into out (same length)."""
+    half = 0.5 * L
+    for i in range(p.shape[0]):
+        x = p[i]
+        if x < -half or x >= half:
+            x = x - L * np.floor((x + half) / L)
+            if x >= half:  # rounding can land on +L/2; fold it back
+                x -= L
+        out[i] = x
+
+
 def wrap_positions(P: np.ndarray, box_length: float) -> np.ndarray:
-    """Map positions into [-L/2, L/2)."""
-    half = 0.5 * box_length
-    out = np.mod(P + half, box_length) - half
-    # np.mod can return box_length for tiny negative inputs; fold it back
-    out[out >= half] -= box_length
+    """Map positions into [-L/2, L/2) (a new array; coordinates already inside are kept
+    exactly, so wrapping twice changes nothing). numba kernel; twin :func:`wrap_positions_reference`."""
+    P = np.ascontiguousarray(P, np.float64)
+    out = np.empty(P.shape)
+    if P.size:
+        _wrap_kernel(P.reshape(-1), float(box_length), out.reshape(-1))
     return out
+
+
+def wrap_positions_reference(P: np.ndarray, box_length: float) -> np.ndarray:
+    """Slow, obvious NumPy twin of :func:`wrap_positions`."""
+    P = np.asarray(P, np.float64)
+    L = float(box_length)
+    half = 0.5 * L
+    out = P - L * np.floor((P + half) / L)
+    out[out >= half] -= L
+    return np.where((P >= -half) & (P < half), P, out)
 
 
 def minimal_image(d: np.ndarray, box_length: float) -> np.ndarray:

@@ -75,7 +75,6 @@ POINT = "{tissue}/nuf~{nu_f}_Pf~{P_f}_nuD~{nu_D}/seed~{seed}"
 RECONSTRUCTION = f"results/reconstruction/{POINT}.h5"
 QUANTIFIERS = f"results/quantifiers/{POINT}.csv"
 UPSILON_TABLE = "results/tables/upsilon.csv"
-VIDEO_RUN = "results/videos/runs/{video}.h5"
 
 
 def numba_env(threads="{threads}"):
@@ -84,8 +83,8 @@ def numba_env(threads="{threads}"):
 
 
 def _python():
-    """The interpreter a rule's shell command runs the package with: the one running Snakemake
-    (so a rule never depends on the caller's PATH: `.venv/bin/snakemake` works without an
+    """The interpreter that runs the package in the shell commands, namely the one running Snakemake
+    (so no job depends on the caller's PATH: `.venv/bin/snakemake` works without an
     activated virtualenv), or the job's own `python` under --use-conda, where the job runs in
     the environment.yml environment instead."""
     from snakemake.settings.types import DeploymentMethod
@@ -96,12 +95,28 @@ def _python():
 
 
 def ecmfate_cli(threads="{threads}"):
-    """Shell prefix of a rule that calls the command line: `<env> <python> -m ecmfate`."""
+    """Shell prefix `<env> <python> -m ecmfate` of the jobs that call the command line."""
     return f"{numba_env(threads)} {_python()} -m ecmfate"
 
 
 def point_path(pattern, **point):
     return pattern.format(**{k: (fmt(v) if k != "tissue" else v) for k, v in point.items()})
+
+
+def video_point(video):
+    """The grid point (tissue, nu_f, P_f, nu_D, seed; canonical strings) that a video shows."""
+    spec = FIGURES["videos"][video]
+    return {k: (fmt(spec[k]) if k in ("nu_f", "P_f", "nu_D") else str(spec[k]))
+            for k in ("tissue", "nu_f", "P_f", "nu_D", "seed")}
+
+
+def video_snapshot_sets(wildcards):
+    """Extra --set of a reconstruction that a video shows: a snapshot every video_snapshot_every."""
+    point = {k: wildcards[k] for k in ("tissue", "nu_f", "P_f", "nu_D", "seed")}
+    if any(video_point(v) == point for v in FIGURES.get("videos", {})):
+        every = fmt(FIGURES.get("video_snapshot_every", 1.0))
+        return f" --set snapshot_every={every}"
+    return ""
 
 
 def all_reconstructions():

@@ -130,8 +130,8 @@ rule table1:
 rule video:
     """Supplementary videos S1-S4: tissue before the injury, the reconstruction, Upsilon(t)."""
     input:
-        run=VIDEO_RUN,
-        csv="results/videos/runs/{video}.csv",
+        run=lambda wc: RECONSTRUCTION.format(**video_point(wc.video)),
+        csv=lambda wc: QUANTIFIERS.format(**video_point(wc.video)),
         script="workflow/scripts/video.py",
         module=plot_module("video"),
     output:

@@ -36,7 +36,7 @@ rule homeostasis:
     log:
         "logs/homeostasis/{tissue}/seed~{seed}.log",
     benchmark:
-        "benchmarks/homeostasis/{tissue}/seed~{seed}.tsv"
+        "logs/benchmarks/homeostasis/{tissue}/seed~{seed}.tsv"
     params:
         chi_l=lambda wc: tissue_param(wc, "chi_l"),
         nu_d=lambda wc: tissue_param(wc, "nu_d"),
@@ -74,17 +74,22 @@ rule injure:
 
 
 rule reconstruct:
-    """The repair phase for one grid point (tissue, nu_f*, P_f, nu_D*) and seed."""
+    """The repair phase for one grid point (tissue, nu_f*, P_f, nu_D*) and seed, and the
+    quantifiers of its snapshots (E, N_C, A, N_E, link fraction, Upsilon) in the same job: one
+    process per run instead of two. A grid point that a video shows also keeps a snapshot every
+    `figures.video_snapshot_every` t_ref (an output-only setting: the trajectory is the same)."""
     input:
         INJURED,
     output:
-        RECONSTRUCTION,
+        h5=RECONSTRUCTION,
+        csv=QUANTIFIERS,
     log:
         f"logs/reconstruction/{POINT}.log",
     benchmark:
-        f"benchmarks/reconstruction/{POINT}.tsv"
+        f"logs/benchmarks/reconstruction/{POINT}.tsv"
     params:
-        sets=SETS_RECONSTRUCTION,
+        sets=lambda wc: SETS_RECONSTRUCTION + video_snapshot_sets(wc),
+        quantify_sets=SETS_QUANTIFY,
         model_version=MODEL_VERSION,
     threads: 1
     resources:
@@ -94,34 +99,5 @@ rule reconstruct:
         "../../environment.yml"
     shell:
         ecmfate_cli() + " reconstruct {input} --nu-f {wildcards.nu_f} --P-f {wildcards.P_f} "
-        "--nu-D {wildcards.nu_D} --seed {wildcards.seed} {params.sets} -o {output} > {log} 2>&1"
-
-
-rule reconstruct_video:
-    """The same trajectory as a grid run (same parameters and seed give the same random
-    stream), with a snapshot every `figures.video_snapshot_every` t_ref for the video frames."""
-    input:
-        lambda wc: point_path(INJURED, tissue=FIGURES["videos"][wc.video]["tissue"],
-                              seed=FIGURES["videos"][wc.video]["seed"]),
-    output:
-        VIDEO_RUN,
-    log:
-        "logs/videos/runs/{video}.log",
-    params:
-        nu_f=lambda wc: fmt(FIGURES["videos"][wc.video]["nu_f"]),
-        P_f=lambda wc: fmt(FIGURES["videos"][wc.video]["P_f"]),
-        nu_D=lambda wc: fmt(FIGURES["videos"][wc.video]["nu_D"]),
-        seed=lambda wc: FIGURES["videos"][wc.video]["seed"],
-        every=fmt(FIGURES.get("video_snapshot_every", 1.0)),
-        sets=SETS_RECONSTRUCTION,
-        model_version=MODEL_VERSION,
-    threads: 1
-    resources:
-        mem_mb=2000,
-        runtime=60,
-    conda:
-        "../../environment.yml"
-    shell:
-        ecmfate_cli() + " reconstruct {input} --nu-f {params.nu_f} --P-f {params.P_f} "
-        "--nu-D {params.nu_D} --seed {params.seed} {params.sets} --set snapshot_every={params.every} "
-        "-o {output} > {log} 2>&1"
+        "--nu-D {wildcards.nu_D} --seed {wildcards.seed} {params.sets} {params.quantify_sets} "
+        "-o {output.h5} --quantify {output.csv} > {log} 2>&1"
