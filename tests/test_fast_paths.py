@@ -1,0 +1,89 @@
+"""The per-step fast paths outside the minimiser, each against its slow, obvious twin:
+periodic wrapping, single-pass pair search (including the buffer-overflow retry), the fused
+edge-rate kernel of nu_f / nu_R, and link membership by sorted search."""
+
+import numpy as np
+import pytest
+
+from ecmfate.events import _is_member
+from ecmfate.fields import Fields, edge_rate, edge_rate_reference, grid_gradient, pic_deposit
+from ecmfate.neighbours import cross_pairs_within, cross_pairs_within_brute, pairs_within, pairs_within_brute
+from ecmfate.params import Params
+from ecmfate.state import wrap_positions, wrap_positions_reference
+
+
+def _sorted_pairs(p):
+    p = np.asarray(p).reshape(-1, 2)
+    return p[np.lexsort((p[:, 1], p[:, 0]))]
+
+
+@pytest.mark.parametrize("L", [10.0, 36.05551275463989])
+def test_wrap_positions_matches_reference_and_is_idempotent(L):
+    rng = np.random.default_rng(7)
+    P = rng.uniform(-3 * L, 3 * L, (4000, 2))
+    P[:500] = rng.uniform(-L / 2, L / 2, (500, 2))
+    P[500] = [-L / 2, L / 2]            # the lower edge stays, the upper edge folds to -L/2
+    P[501] = [-1e-17, -L / 2 - 1e-17]   # tiny negatives: no +L/2 from rounding
+    P[502] = [1.5 * L, -2.5 * L]        # exact multiples
+    a = wrap_positions(P, L)
+    assert np.array_equal(a, wrap_positions_reference(P, L))
+    assert a.min() >= -L / 2 and a.max() < L / 2
+    assert np.array_equal(wrap_positions(a, L), a)  # already inside: unchanged, bit for bit
+    assert np.array_equal(a[:500], P[:500])
+    assert a[500, 1] == -L / 2
+    # same point modulo L
+    k = (P - a) / L
+    assert np.allclose(k, np.round(k), atol=1e-9)
+
+
+def test_wrap_positions_shapes():
+    assert wrap_positions(np.zeros((0, 2)), 3.0).shape == (0, 2)
+    assert np.array_equal(wrap_positions(np.array([1.0, 7.0, -2.5]), 4.0), [1.0, -1.0, 1.5])
+
+
+@pytest.mark.parametrize("clustered", [False, True])
+def test_single_pass_pairs_match_brute_force_even_past_the_buffer(clustered):
+    """The pair kernels write into a buffer sized from the uniform-density estimate; a clustered
+    state has many times that many pairs and must take the exact-size second pass."""
+    rng = np.random.default_rng(3)
+    L, cutoff = 30.0, 1.0
+    if clustered:  # everything within a few cut-offs: ~50x the uniform estimate
+        P = wrap_positions(rng.normal(0.0, 1.5, (600, 2)), L)
+    else:
+        P = rng.uniform(-L / 2, L / 2, (600, 2))
+    fast = pairs_within(P, L, cutoff)
+    ref = pairs_within_brute(P, L, cutoff)
+    assert len(fast) == len(ref) > 0
+    assert np.array_equal(_sorted_pairs(fast), _sorted_pairs(ref))
+    expected = 0.5 * len(P) ** 2 * np.pi * cutoff**2 / L**2
+    assert (len(ref) > 1.5 * expected + 64) == clustered  # the case really exercises the retry
+    A = P[:200]
+    fast = cross_pairs_within(A, P, L, cutoff)
+    assert np.array_equal(_sorted_pairs(fast), _sorted_pairs(cross_pairs_within_brute(A, P, L, cutoff)))
+
+
+def test_edge_rate_matches_interpolate_then_formula():
+    p = Params()
+    rng = np.random.default_rng(5)
+    L, n = p.box_length, p.pic_n
+    # a wound-like density: full on one side, empty on the other, so g and both psi factors vary
+    pts = rng.uniform(-L / 2, L / 2, (3000, 2))
+    pts = pts[(pts[:, 0] < 0) | (rng.random(len(pts)) < 0.1)]
+    rho = pic_deposit(pts, 0.2, L, n)
+    gx, gy = grid_gradient(rho, L)
+    f = Fields(rho, rho, np.zeros_like(rho), gx, gy, L)
+    X = rng.uniform(-L, L, (5000, 2))  # outside the box too: periodic
+    for nu_star in (2.0, 20.0):
+        a = edge_rate(f, X, nu_star, p)
+        b = edge_rate_reference(f, X, nu_star, p)
+        assert np.allclose(a, b, rtol=1e-12, atol=1e-300)
+        assert b.max() > 0.1 * nu_star and b.min() < 1e-3 * nu_star  # both tails exercised
+    assert edge_rate(f, np.zeros((0, 2)), 1.0, p).shape == (0,)
+
+
+def test_is_member_matches_isin():
+    rng = np.random.default_rng(11)
+    for n_table, n_keys in [(0, 5), (5, 0), (1, 50), (300, 2000), (3000, 40)]:
+        table = rng.integers(0, 600, n_table)
+        keys = rng.integers(0, 600, n_keys)
+        assert np.array_equal(_is_member(keys, table), np.isin(keys, table))
