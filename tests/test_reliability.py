@@ -304,6 +304,11 @@ def _make_bad(kind: str, good: Path, dest: Path) -> Path:
         with h5py.File(good, "r") as f:
             addr = h5py.h5o.get_info(f["snapshots/00001/cells"].id).addr
         dest.write_bytes(data[:addr] + bytes(64) + data[addr + 64:])
+    elif kind == "flipped_byte":  # one bit of the injured fibres' positions, as a bad disk sector would
+        with h5py.File(good, "r") as f:
+            ds = f["snapshots/00001/fibers/Y"]
+            addr = ds.id.get_chunk_info(0).byte_offset + 8 * ds.size // 2
+        dest.write_bytes(data[:addr] + bytes([data[addr] ^ 0x10]) + data[addr + 1:])
     elif kind == "not_hdf5":
         dest.write_text("t,n_cells\n0,21\n")
     elif kind == "foreign_hdf5":
@@ -353,6 +358,7 @@ BAD_FILES = [
     ("bad_shape", "snapshot 00001 is inconsistent"), ("params_not_json", "parameters are not valid JSON"),
     ("params_unknown_name", "'nu_ff'"), ("no_params", "missing attribute 'params'"),
     ("no_snapshots", "holds no snapshots"),
+    ("flipped_byte", "corrupted data in snapshot 00001, dataset 'fibers/Y' (checksum mismatch"),
 ]
 READERS = {
     "relax": lambda f, o: ["relax", f, "-o", o],
@@ -377,6 +383,26 @@ def test_bad_file_one_line_error_from_every_reader(small, tmp_path, capsys, kind
         one_line_error(rc, err, f"ecmfate {command}: error: {bad}", message, code=2)
         assert not out.exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ([] if kind == "missing" else ["bad.h5"])
+
+
+def test_every_dataset_carries_a_checksum_and_a_flipped_byte_is_refused(small, tmp_path):
+    """Every dataset of a written file has the Fletcher32 filter; a bit flipped in the data of any
+    one of them (a snapshot's or a time series) is refused by read_run, naming file and dataset."""
+    good = small["rec"]
+    with h5py.File(good, "r") as f:
+        names = []
+        f.visititems(lambda n, o: names.append(n) if isinstance(o, h5py.Dataset) else None)
+        assert names and all(f[n].fletcher32 for n in names)
+        where = {n: f[n].id.get_chunk_info(0).byte_offset for n in names if f[n].size}
+    data = good.read_bytes()
+    picks = ["snapshots/00002/cells/R", "snapshots/00001/links/ell", "timeseries/energy", "timeseries/n_cells"]
+    for n in picks:
+        bad = tmp_path / f"{n.replace('/', '_')}.h5"
+        bad.write_bytes(data[:where[n]] + bytes([data[where[n]] ^ 0x01]) + data[where[n] + 1:])
+        with pytest.raises(io.FileFormatError, match=re.escape(str(bad)) + ".*corrupted data in .*checksum") as e:
+            io.read_run(bad)
+        assert "\n" not in str(e.value) and n.split("/")[-1] in str(e.value)
+    assert io.read_run(good).snapshots
 
 
 def test_bad_files_in_real_processes(small, tmp_path):

@@ -18,10 +18,11 @@ ecmfate, figures and tables included) and renamed into place once complete, so a
 job never leaves a file that looks finished; a temporary file left by a process killed in the
 milliseconds of that write is removed by the next write to the same target (or the next
 :func:`check_writable`) on the same host once its process is gone. Datasets are written without
-HDF5 timestamps, so the same run gives the same dataset bytes.
+HDF5 timestamps, so the same run gives the same dataset bytes, and with a Fletcher32 checksum
+(chunked), so a byte changed later in their data is refused when read.
 
 Every reader raises :class:`FileFormatError` (one line naming the file) for a missing, empty,
-truncated or damaged file, another format, a newer format version, or a missing group,
+truncated or damaged file, data that fails its checksum, another format, a newer format version, or a missing group,
 dataset or attribute.
 """
 
@@ -273,7 +274,7 @@ def _write_snapshot(group, tissue: Tissue) -> None:
     group.attrs["phase"] = tissue.phase
     arrays = tissue.arrays()
     for key, (attr, _) in _SNAPSHOT_LAYOUT.items():
-        group.create_dataset(key, data=arrays[attr], track_times=False)
+        group.create_dataset(key, data=arrays[attr], track_times=False, fletcher32=True)
 
 
 def _hdf5_image(params: Params, snapshots: Iterable[Tissue], timeseries: Mapping[str, np.ndarray],
@@ -295,7 +296,7 @@ def _hdf5_image(params: Params, snapshots: Iterable[Tissue], timeseries: Mapping
             _write_snapshot(snaps.create_group(f"{i:05d}"), tissue)
         ts = f.create_group("timeseries", track_order=True)
         for name, values in timeseries.items():
-            ts.create_dataset(name, data=np.asarray(values), track_times=False)
+            ts.create_dataset(name, data=np.asarray(values), track_times=False, fletcher32=True)
         f.flush()
         return f.id.get_file_image()
 
@@ -388,6 +389,21 @@ def _params_from(f, path) -> Params:
         raise FileFormatError(f"{path}: {exc}") from None
 
 
+def _dataset_values(ds, what: str, path) -> np.ndarray:
+    """The values of a dataset; a Fletcher32 checksum mismatch (bytes changed after writing)
+    or other unreadable data is a one-line FileFormatError naming the file and the dataset."""
+    try:
+        return ds[()]
+    except OSError as exc:
+        text = _short(exc)
+        low = text.lower()
+        # HDF5 reports a Fletcher32 mismatch as a failure of the filter (the only filter ecmfate uses)
+        if "checksum" in low or "fletcher" in low or ("filter" in low and ds.fletcher32):
+            raise FileFormatError(f"{path}: corrupted data in {what} (checksum mismatch: the file was changed "
+                                  "after it was written)") from None
+        raise FileFormatError(f"{path}: damaged HDF5 file: {what} unreadable: {text}") from None
+
+
 def _read_snapshot(group, name, box_length, path) -> Tissue:
     import h5py
 
@@ -401,7 +417,7 @@ def _read_snapshot(group, name, box_length, path) -> Tissue:
             raise FileFormatError(f"{path}: snapshot {name} lacks dataset '{key}'")
         if not isinstance(group[key], h5py.Dataset):
             raise FileFormatError(f"{path}: snapshot {name}: '{key}' is not a dataset")
-        kw[attr] = group[key][()]
+        kw[attr] = _dataset_values(group[key], f"snapshot {name}, dataset '{key}'", path)
     phase = _text_attr(group, "phase", "")
     if phase not in PHASES:
         raise FileFormatError(f"{path}: snapshot {name} has unknown phase {phase!r}")
@@ -466,7 +482,7 @@ def read_run(path) -> Run:
             obj = f["timeseries"][name]
             if not isinstance(obj, h5py.Dataset) or obj.ndim != 1:
                 raise FileFormatError(f"{path}: time series '{name}' is not a 1-D dataset")
-            ts[name] = obj[()]
+            ts[name] = _dataset_values(obj, f"time series '{name}'", path)
         try:
             prov = json.loads(_text_attr(f, "provenance", "{}"))
         except (TypeError, json.JSONDecodeError):
