@@ -305,7 +305,8 @@ def gaussian_smooth(grid: np.ndarray, length: float, box_length: float) -> np.nd
 
 def gaussian_smooth_reference(grid: np.ndarray, length: float, box_length: float) -> np.ndarray:
     """Slow twin of :func:`gaussian_smooth`: direct periodic convolution with the sampled Gaussian
-    (summed over the nearest periodic images), normalised to keep the integral."""
+    (summed over the nearest periodic images), normalised to keep the integral; equal to the FFT
+    version to ~1e-6 once the Gaussian is resolved (length >~ 1.5 grid spacings)."""
     grid = np.asarray(grid, float)
     if length <= 0:
         return grid

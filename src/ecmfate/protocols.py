@@ -30,7 +30,7 @@ from .neighbours import crossing_pairs
 from .params import Params
 from .state import Tissue, wrap_positions
 
-__all__ = ["initial_network", "homeostasis", "injure", "reconstruct", "timeseries_of", "SimulationError",
+__all__ = ["initial_network", "seed_cells", "homeostasis", "injure", "reconstruct", "timeseries_of", "SimulationError",
            "ProtocolRun"]
 
 
@@ -63,6 +63,18 @@ def initial_network(params: Params, seed: int) -> Tissue:
     return tissue
 
 
+def seed_cells(tissue: Tissue, params: Params, seed: int) -> Tissue:
+    """``homeostasis_start = "seeded"``: add ``n_cells_target`` cells of radius R_new at uniform
+    positions (eta ~ U[0, 1]) to ``tissue`` in place, from their own random stream (so the
+    initial network is the same as without them). Returns the tissue."""
+    gen = rng_mod.stream(seed, "seeded_cells", params.physics_json())
+    L = tissue.box_length
+    n = params.n_cells_target
+    X = wrap_positions(gen.uniform(-0.5 * L, 0.5 * L, size=(n, 2)), L)
+    tissue.add_cells(X, np.full(n, params.R_new), gen.random(n))
+    return tissue
+
+
 def _refresh_cell_fiber_strength(tissue: Tissue, params: Params) -> None:
     from .mechanics import cell_fiber_strength
 
@@ -88,9 +100,20 @@ def _row(tissue: Tissue, info, params: Params) -> dict:
             "relax_iterations": it}
 
 
+def _diag_row(tissue: Tissue, f, params: Params) -> dict:
+    """The band diagnostics of one recorded step (:mod:`ecmfate.diagnostics`), from the step's fields."""
+    from .diagnostics import band_row
+
+    return band_row(tissue, f, params)
+
+
 def _columns(rows: list[dict]) -> dict[str, np.ndarray]:
-    ints = {"n_cells", "n_fibers", "n_links", "n_signals", "relax_iterations"}
-    return {k: np.array([r[k] for r in rows], dtype=np.int64 if k in ints else np.float64) for k in _TS}
+    from .diagnostics import DIAGNOSTIC_COLUMNS, INT_COLUMNS
+
+    ints = {"n_cells", "n_fibers", "n_links", "n_signals", "relax_iterations", *INT_COLUMNS}
+    # the band diagnostics are written when every row has them (homeostasis and reconstruction)
+    keys = list(_TS) + [k for k in DIAGNOSTIC_COLUMNS if rows and all(k in r for r in rows)]
+    return {k: np.array([r[k] for r in rows], dtype=np.int64 if k in ints else np.float64) for k in keys}
 
 
 def timeseries_of(snapshots: list[Tissue], params: Params, relax_infos=None) -> dict[str, np.ndarray]:
@@ -185,7 +208,7 @@ def _run_phase(tissue: Tissue, params: Params, gen: np.random.Generator, duratio
         tissue.t = t_now
         tissue.phase = phase
         if step % params.record_every == 0 or step == n_steps:
-            rows.append(_row(tissue, info, params))
+            rows.append({**_row(tissue, info, params), **_diag_row(tissue, f, params)})
         if step in snap_at:
             snaps.append(tissue.copy())
         prog.tick(tissue.t)
@@ -201,6 +224,8 @@ def homeostasis(params: Params, seed: int, progress: bool = False) -> ProtocolRu
     population is capped at ``n_cells_target`` when ``cell_population_cap`` is on
     (documented in docs/model.md). The last snapshot has phase "homeostasis"."""
     initial = initial_network(params, seed)
+    if params.homeostasis_start == "seeded":
+        seed_cells(initial, params, seed)
     gen = rng_mod.stream(seed, "homeostasis", params.physics_json())
     from .mechanics import relax
 
@@ -211,7 +236,8 @@ def homeostasis(params: Params, seed: int, progress: bool = False) -> ProtocolRu
                                      "homeostasis", progress)
     if not snaps or snaps[-1].t != tissue.t:
         snaps.append(tissue.copy())
-    return ProtocolRun(snapshots=[start] + snaps, timeseries=_columns([_row(start, info0, params)] + rows))
+    first = {**_row(start, info0, params), **_diag_row(start, None, params)}
+    return ProtocolRun(snapshots=[start] + snaps, timeseries=_columns([first] + rows))
 
 
 def injure(tissue: Tissue, params: Params) -> list[Tissue]:
@@ -246,4 +272,5 @@ def reconstruct(pre_injury: Tissue, injured: Tissue, params: Params, seed: int,
                                      "reconstruction", progress)
     first = [pre_injury.copy(), injured.copy()]
     return ProtocolRun(snapshots=first + snaps,
-                       timeseries=_columns([_row(injured, None, params)] + rows))
+                       timeseries=_columns([{**_row(injured, None, params), **_diag_row(injured, None, params)}]
+                                           + rows))

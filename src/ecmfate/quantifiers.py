@@ -66,7 +66,7 @@ __all__ = [
     "fiber_neighbour_pairs", "fiber_neighbour_pairs_brute",
     "connected_components", "connected_components_brute",
     "cluster_alignment", "region_mask", "structures", "quantify_structures",
-    "quantify", "quantify_regions", "upsilon", "quantify_snapshots",
+    "quantify", "quantify_regions", "upsilon", "quantify_snapshots", "crossing_points",
 ]
 
 #: Regions reported for every snapshot, in this order.
@@ -326,17 +326,7 @@ def structures(tissue: Tissue, params: Params) -> Structures:
     fsize_c = np.bincount(flab, minlength=nfc)
     lam_c = cluster_alignment(theta, flab, nfc)
 
-    if m:
-        cr, s, _ = crossing_pairs(Y, theta, params.L_f, L)
-        # crossings of *unlinked* pairs: a linked pair counts once, at its link point, even when
-        # the alignment torque has turned it (nearly) parallel so that the segments no longer cross
-        if tissue.n_links and len(cr):
-            linked = np.isin(cr[:, 0] * m + cr[:, 1], tissue.pairs[:, 0] * m + tissue.pairs[:, 1])
-            cr, s = cr[~linked], s[~linked]
-        k = cr[:, 0]
-        cpts = wrap_positions(Y[k] + s[:, None] * np.stack([np.cos(theta[k]), np.sin(theta[k])], 1), L)
-    else:
-        cpts = np.zeros((0, 2))
+    cpts = _crossing_points(Y, theta, tissue.pairs, tissue.n_links, params, L)
     lpts = tissue.link_points()
     return Structures(
         X=X, Y=Y, cell_pairs=cp, cell_degree=degree, cell_cluster=clab, cell_cluster_size=csize,
@@ -344,6 +334,29 @@ def structures(tissue: Tissue, params: Params) -> Structures:
         fiber_cluster_size=fsize_c[flab].astype(np.int64), fiber_lambda=lam_c[flab],
         n_fiber_clusters=int(nfc), crossing_points=cpts, link_points=lpts,
     )
+
+
+def _crossing_points(Y, theta, pairs, n_links, params: Params, L: float) -> np.ndarray:
+    m = len(Y)
+    if not m:
+        return np.zeros((0, 2))
+    cr, s, _ = crossing_pairs(Y, theta, params.L_f, L)
+    # crossings of *unlinked* pairs: a linked pair counts once, at its link point, even when
+    # the alignment torque has turned it (nearly) parallel so that the segments no longer cross
+    if n_links and len(cr):
+        linked = np.isin(cr[:, 0] * m + cr[:, 1], pairs[:, 0] * m + pairs[:, 1])
+        cr, s = cr[~linked], s[~linked]
+    k = cr[:, 0]
+    return wrap_positions(Y[k] + s[:, None] * np.stack([np.cos(theta[k]), np.sin(theta[k])], 1), L)
+
+
+def crossing_points(tissue: Tissue, params: Params) -> np.ndarray:
+    """Intersection points (wrapped) of the crossing fibre pairs that are not linked: with the
+    link points, what the link fraction counts (links / (links + these crossings))."""
+    L = tissue.box_length
+    Y = _as_points(tissue.Y, L)
+    theta = np.ascontiguousarray(tissue.theta, np.float64)
+    return _crossing_points(Y, theta, tissue.pairs, tissue.n_links, params, L)
 
 
 def region_mask(P: np.ndarray, box_length: float, region: str) -> np.ndarray:
