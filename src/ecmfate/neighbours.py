@@ -50,34 +50,58 @@ def _bin_points(P, L, nb):
 
 
 @njit(cache=True)
+def _fold(d, L, half):
+    """Minimal image of a coordinate difference of two points inside the box, |d| < L."""
+    if d > half:
+        return d - L
+    if d < -half:
+        return d + L
+    return d
+
+
+@njit(cache=True)
 def _pairs_cells(P, L, cutoff, nb, write, out):
-    """One pass over neighbouring bins. Counts every pair and writes the first len(out) of them
-    when ``write`` (so one pass suffices when ``out`` is large enough; see :func:`_collect`)."""
+    """One pass over each bin and its 4 "forward" neighbour bins (a half shell: every pair of
+    neighbouring bins is visited once). Counts every pair and writes the first len(out) of them
+    as (min, max) when ``write`` (so one pass suffices when ``out`` is large enough; see
+    :func:`_collect`). Needs nb >= 3 and points inside [-L/2, L/2)."""
     order, start = _bin_points(P, L, nb)
+    n = P.shape[0]
+    Q = np.empty((n, 2))  # coordinates in bin order, for locality
+    for k in range(n):
+        Q[k, 0] = P[order[k], 0]
+        Q[k, 1] = P[order[k], 1]
     cap = out.shape[0]
+    half = 0.5 * L
     c2 = cutoff * cutoff
     npairs = 0
     for cx in range(nb):
         for cy in range(nb):
             b = cx * nb + cy
             for ii in range(start[b], start[b + 1]):
+                xi = Q[ii, 0]
+                yi = Q[ii, 1]
                 i = order[ii]
-                for dx in range(-1, 2):
-                    for dy in range(-1, 2):
-                        nx = (cx + dx) % nb
-                        ny = (cy + dy) % nb
-                        b2 = nx * nb + ny
-                        for jj in range(start[b2], start[b2 + 1]):
-                            j = order[jj]
-                            if j <= i:
-                                continue
-                            ddx = _mi(P[j, 0] - P[i, 0], L)
-                            ddy = _mi(P[j, 1] - P[i, 1], L)
-                            if ddx * ddx + ddy * ddy <= c2:
-                                if write and npairs < cap:
-                                    out[npairs, 0] = i
-                                    out[npairs, 1] = j
-                                npairs += 1
+                for q in range(5):  # (0, 0) then (0, 1), (1, -1), (1, 0), (1, 1)
+                    nx = cx if q < 2 else cx + 1
+                    ny = cy + (0 if q == 0 else (1 if q == 1 else q - 3))
+                    if nx >= nb:
+                        nx -= nb
+                    if ny >= nb:
+                        ny -= nb
+                    elif ny < 0:
+                        ny += nb
+                    b2 = nx * nb + ny
+                    j0 = ii + 1 if q == 0 else start[b2]
+                    for jj in range(j0, start[b2 + 1]):
+                        ddx = _fold(Q[jj, 0] - xi, L, half)
+                        ddy = _fold(Q[jj, 1] - yi, L, half)
+                        if ddx * ddx + ddy * ddy <= c2:
+                            if write and npairs < cap:
+                                j = order[jj]
+                                out[npairs, 0] = min(i, j)
+                                out[npairs, 1] = max(i, j)
+                            npairs += 1
     return npairs
 
 
@@ -152,8 +176,9 @@ def _check(L, cutoff):
 def pairs_within(P: np.ndarray, L: float, cutoff: float) -> np.ndarray:
     """All pairs (i, j), i < j, with minimal-image distance |P_j - P_i| <= cutoff.
 
-    Cell lists with bins of side >= cutoff; O(n) for a fixed density. Pairs come out in a
-    deterministic order (by bin, then by index)."""
+    Cell lists with bins of side >= cutoff, each pair of neighbouring bins visited once; O(n) for a
+    fixed density. Pairs come out in a deterministic order (by bin of the first point found, then
+    by position in the bin)."""
     _check(L, cutoff)
     P = np.ascontiguousarray(P, np.float64).reshape(-1, 2)
     nb = _n_bins(L, cutoff)
