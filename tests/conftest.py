@@ -62,3 +62,47 @@ def pytest_collection_modifyitems(config, items):
     if len(keep) != len(items):
         config.hook.pytest_deselected(items=[item for item in items if item.get_closest_marker("paper")])
         items[:] = keep
+
+
+def _make_read_only(folder) -> str | None:
+    """Make ``folder`` read-only for this process: permission bits for an ordinary user, the
+    immutable attribute (chattr +i) for root, whom permission bits do not stop. Returns how, or
+    None when neither works here."""
+    import shutil
+    import subprocess
+
+    folder.chmod(0o555)
+    if not os.access(folder, os.W_OK):
+        return "permissions"
+    folder.chmod(0o755)
+    if shutil.which("chattr") and subprocess.run(["chattr", "+i", str(folder)], capture_output=True).returncode == 0:
+        return "immutable"
+    return None
+
+
+@pytest.fixture
+def read_only_dir(tmp_path):
+    """An empty folder that this process (root included) cannot write into: (path, how). Tries
+    tmp_path, then a folder in the repository (chattr needs a file system that has the attribute);
+    fails (never skips) when no read-only folder can be made."""
+    import shutil
+    import subprocess
+    import tempfile
+    from pathlib import Path
+
+    made = []
+    try:
+        for base in (tmp_path, Path(__file__).resolve().parents[1]):
+            folder = Path(tempfile.mkdtemp(prefix=".ro-drill-", dir=base))
+            made.append(folder)
+            how = _make_read_only(folder)
+            if how:
+                yield folder, how
+                return
+        pytest.fail("cannot make a read-only folder here (not root: chmod; root: chattr +i on ext4/xfs/btrfs)")
+    finally:
+        for folder in made:
+            if shutil.which("chattr"):
+                subprocess.run(["chattr", "-i", str(folder)], capture_output=True)
+            folder.chmod(0o755)
+            shutil.rmtree(folder, ignore_errors=True)

@@ -256,24 +256,21 @@ def test_io_bad_files(tmp_path, small_params, how, msg):
         io.read_run(path)
 
 
-def test_io_missing_file_and_unwritable(tmp_path, small_params):
+def test_io_missing_file_and_unwritable(tmp_path, small_params, read_only_dir):
     with pytest.raises(io.FileFormatError, match="no such file"):
         io.read_run(tmp_path / "nope.h5")
     blocker = tmp_path / "afile"
     blocker.write_text("x")
     with pytest.raises(OSError, match="cannot create output folder|not a directory"):
         io.check_writable(blocker / "sub" / "x.h5")
-    ro = tmp_path / "ro"
-    ro.mkdir()
-    ro.chmod(0o500)
-    try:
-        import os
-        if os.access(ro, os.W_OK):  # root ignores permission bits
-            pytest.skip("running as a user who can write anywhere")
-        with pytest.raises(OSError, match="not writable"):
-            io.check_writable(ro / "x.h5")
-    finally:
-        ro.chmod(0o700)
+    # a real read-only folder (permission bits, or chattr +i for root): the probe cannot be created
+    ro, how = read_only_dir
+    reason = "Permission denied" if how == "permissions" else "Operation not permitted"
+    with pytest.raises(OSError, match=f"output folder '{ro}' is not writable: {reason}"):
+        io.check_writable(ro / "x.h5")
+    with pytest.raises(OSError, match="not writable"):
+        io.write_run(ro / "x.h5", small_params, [random_tissue(small_params)], {})
+    assert list(ro.iterdir()) == []
 
 
 def test_io_atomic_on_failure(tmp_path, small_params):

@@ -462,7 +462,7 @@ def _unshare_available() -> bool:
     return probe.returncode == 0
 
 
-needs_mounts = pytest.mark.skipif(not _unshare_available(), reason="needs root and `unshare -m` to mount a tmpfs")
+MOUNTS = _unshare_available()  # root with `unshare -m`: also drill a real read-only / full tmpfs
 
 
 def _in_private_mount(tmp_path, options, argv):
@@ -479,24 +479,49 @@ def _in_private_mount(tmp_path, options, argv):
     return proc.returncode, proc.stderr, (tmp_path / "listing").read_text().split()
 
 
-@needs_mounts
-def test_read_only_output_folder_refused_before_the_simulation(small, tmp_path):
+def test_read_only_output_folder_refused_before_the_simulation(small, tmp_path, read_only_dir):
+    """A folder this user cannot write into (permission bits; for root the immutable attribute,
+    and a read-only tmpfs where `unshare -m` works): refused at once, nothing left."""
+    ro, how = read_only_dir
+    long_run = ["reconstruct", small["inj"], *REC, *SMALL, "--set", "t_reconstruction=10000"]
     t0 = time.monotonic()
-    rc, err, listing = _in_private_mount(tmp_path, "ro,size=64k", ["reconstruct", small["inj"], *REC, *SMALL,
-                                                                   "--set", "t_reconstruction=10000",
-                                                                   "-o", tmp_path / "mnt" / "out.h5"])
-    one_line_error(rc, err, "is not writable: Read-only file system", code=2)
-    assert listing == [] and time.monotonic() - t0 < 30
+    rc, _, err = run_cli(*long_run, "-o", ro / "out.h5", timeout=60)
+    one_line_error(rc, err, f"output folder '{ro}' is not writable", code=2)
+    assert list(ro.iterdir()) == [] and time.monotonic() - t0 < 30
+    if MOUNTS:
+        rc, err, listing = _in_private_mount(tmp_path, "ro,size=64k", [*long_run, "-o", tmp_path / "mnt" / "out.h5"])
+        one_line_error(rc, err, "is not writable: Read-only file system", code=2)
+        assert listing == []
 
 
-@needs_mounts
+def _fsize_limited(limit):
+    """preexec_fn: files of this process may not grow beyond ``limit`` bytes (EFBIG, "File too
+    large", once SIGXFSZ is ignored): a full disk for one process, which works as root too."""
+    import resource
+
+    def preexec():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    return preexec
+
+
 def test_disk_full_leaves_no_file(small, tmp_path):
     """A full disk is only found when the file is written (after the simulation): one line, and
-    neither the output nor a temporary file is left."""
-    rc, err, listing = _in_private_mount(tmp_path, "size=16k", ["reconstruct", small["inj"], *REC, *SMALL,
-                                                                "-o", tmp_path / "mnt" / "out.h5"])
-    one_line_error(rc, err, "cannot write", "No space left on device", code=2)
-    assert listing == []
+    neither the output nor a temporary file is left (file-size limit; and a 16 kB tmpfs where
+    `unshare -m` works)."""
+    out = tmp_path / "out" / "out.h5"
+    proc = subprocess.run([sys.executable, "-m", "ecmfate.cli", "reconstruct", str(small["inj"]), *REC, *SMALL,
+                           "-o", str(out)], capture_output=True, text=True, env=env(), timeout=120,
+                          preexec_fn=_fsize_limited(16384))
+    one_line_error(proc.returncode, proc.stderr, f"cannot write '{out}'", "File too large", code=2)
+    assert list(out.parent.iterdir()) == []
+    assert small["rec"].stat().st_size > 16384  # the limit is below the file's size
+    if MOUNTS:
+        rc, err, listing = _in_private_mount(tmp_path, "size=16k", ["reconstruct", small["inj"], *REC, *SMALL,
+                                                                    "-o", tmp_path / "mnt" / "out.h5"])
+        one_line_error(rc, err, "cannot write", "No space left on device", code=2)
+        assert listing == []
 
 
 # ===================================================== 2b. one command killed
