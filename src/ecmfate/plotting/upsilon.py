@@ -5,7 +5,8 @@ Upsilon = sqrt((dE/E0)^2 + (dA/A0)^2 + (dN_C/N_C0)^2 + (dN_E/N_E0)^2), dX = X(t_
 one row per run and region with columns tissue, chi_l, nu_d, nu_f, P_f, nu_D, seed, region,
 upsilon, N_E, n_links, n_links_pre, ...).
 
-Outcome reading of :func:`phase_map` (:func:`classify_outcome`), after the three final states of
+Outcome reading of :func:`phase_map` (:func:`ecmfate.outcomes.classify_outcome`, the same rule as the
+claims report :mod:`ecmfate.claims`), after the three final states of
 the paper's Sec. 3.3 / Discussion: (i) regeneration: "same number of adipocytes and lobule-like
 clusters" = low Upsilon; (iii) scar: "the injured zone is filled with highly interconnected ...
 fibers with very few adipocytes" = large Upsilon with a cell deficit and a dense linked network;
@@ -24,22 +25,18 @@ On the means over the seeds of one (tissue, nu_D*, nu_f*, P_f):
 
 from __future__ import annotations
 
-import math
 from typing import Mapping
 
 import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 
+from ..outcomes import OUTCOMES, REGENERATION_MAX, SCAR_CELL_RATIO, SCAR_LINK_RATIO, classify_outcome, outcome_table
 from .style import fmt_number, nu_f_colours, use_style
 
 __all__ = ["upsilon_vs_Pf", "upsilon_panels", "phase_map", "classify_outcome", "outcome_table", "summarise",
            "REGENERATION_MAX", "SCAR_CELL_RATIO", "SCAR_LINK_RATIO", "OUTCOMES"]
 
-REGENERATION_MAX = 1.0
-SCAR_CELL_RATIO = 0.8
-SCAR_LINK_RATIO = 1.0
-OUTCOMES = ("regeneration", "unstructured", "scar")
 _NEEDED = ("nu_f", "P_f", "seed", "upsilon")
 
 
@@ -135,36 +132,8 @@ def upsilon_panels(df_by_panel: Mapping[str, pd.DataFrame], suptitle: str = "", 
 
 
 # ------------------------------------------------------------------ outcome reading
-def classify_outcome(upsilon: float, N_E: float, link_ratio: float, regeneration_max: float = REGENERATION_MAX,
-                     scar_cell_ratio: float = SCAR_CELL_RATIO, scar_link_ratio: float = SCAR_LINK_RATIO) -> str:
-    """The reading of one (mean) outcome: "regeneration", "scar", "unstructured", or "n/a" when
-    Upsilon is missing (rule in the module docstring). ``N_E`` = n_cells / n_cells_pre and
-    ``link_ratio`` = n_links / n_links_pre in the region; a missing value fails its test."""
-    if upsilon is None or not math.isfinite(upsilon):
-        return "n/a"
-    if upsilon < regeneration_max:
-        return "regeneration"
-    cells_lost = N_E is not None and math.isfinite(N_E) and N_E <= scar_cell_ratio
-    linked = link_ratio is not None and math.isfinite(link_ratio) and link_ratio >= scar_link_ratio
-    return "scar" if (cells_lost and linked) else "unstructured"
-
-
-def outcome_table(table: pd.DataFrame, region: str | None = None, **rule) -> pd.DataFrame:
-    """Means over the seeds per (tissue, nu_D, nu_f, P_f) of Upsilon, N_E and the link ratio
-    n_links/n_links_pre, with the reading of :func:`classify_outcome` (column ``outcome``)."""
-    needed = ("tissue", "nu_D", "nu_f", "P_f", "seed", "upsilon", "N_E", "n_links", "n_links_pre")
-    table = _check(table, needed=needed, region=region, what="phase_map")
-    t = table.copy()
-    # pandas division: x/0 = inf, 0/0 = NaN (no pre-injury links in the region)
-    t["link_ratio"] = t["n_links"].astype(float) / t["n_links_pre"].astype(float)
-    keys = ["tissue", "nu_D", "nu_f", "P_f"]
-    order = {name: i for i, name in enumerate(dict.fromkeys(t["tissue"]))}
-    g = t.groupby(keys, sort=False).agg(upsilon=("upsilon", "mean"), upsilon_sd=("upsilon", "std"),
-                                        N_E=("N_E", "mean"), link_ratio=("link_ratio", "mean"),
-                                        n=("upsilon", "count")).reset_index()
-    g["outcome"] = [classify_outcome(u, ne, lr, **rule) for u, ne, lr in zip(g["upsilon"], g["N_E"], g["link_ratio"])]
-    g["_o"] = g["tissue"].map(order)
-    return g.sort_values(["_o", "nu_D", "nu_f", "P_f"]).drop(columns="_o").reset_index(drop=True)
+# classify_outcome and outcome_table live in ecmfate.outcomes (one rule for the phase map and the
+# claims report); imported above and re-exported here.
 
 
 _SHORT = {"regeneration": "regeneration", "unstructured": "unstructured", "scar": "scar", "n/a": "n/a"}
