@@ -7,9 +7,12 @@ configfile: "config/config.yaml"
 
 
 include: "workflow/rules/common.smk"
+include: "workflow/rules/common_study.smk"
 include: "workflow/rules/simulate.smk"
 include: "workflow/rules/analyse.smk"
 include: "workflow/rules/figures.smk"
+include: "workflow/rules/claims.smk"
+include: "workflow/rules/calibration.smk"
 
 
 report: "workflow/report/workflow.rst"
@@ -25,6 +28,11 @@ localrules:
     fig_snapshots,
     fig_upsilon,
     fig_phase_upsilon,
+    fig_diagnostics,
+    claims,
+    cal_summary,
+    cal_figure,
+    calibration,
 
 
 rule all:
@@ -32,4 +40,6 @@ rule all:
         all_quantifiers(),
         UPSILON_TABLE,
         figure_targets(),
+        CLAIMS_TABLE,
+        diagnostic_targets(),
     default_target: True

@@ -76,6 +76,7 @@ rule fig_phase_upsilon:
         table=UPSILON_TABLE,
         script="workflow/scripts/fig_phase_upsilon.py",
         module=plot_module("upsilon"),
+        outcomes=str(Path(workflow.basedir) / "src" / "ecmfate" / "outcomes.py"),
     output:
         pdf="results/figures/phase_upsilon.pdf",
         png=report("results/figures/phase_upsilon.png", caption="../report/phase_upsilon.rst",
@@ -150,3 +151,31 @@ rule video:
         "../../environment.yml"
     script:
         "../scripts/video.py"
+
+
+# ------------------------------------------------------- run diagnostics (issue 14)
+# (DIAGNOSTIC_FIGS and diagnostic_targets are in common_study.smk)
+wildcard_constraints:
+    diagfig=_alt(sorted(DIAGNOSTIC_FIGS)),
+
+
+rule fig_diagnostics:
+    """Run diagnostics of one reconstruction of Figs. 3-4: wound and intact bands over time (cells,
+    fibres, links, signals, link fraction, the gating factors of nu_a(X)) and maps of nu_a(X) at the
+    end of the homeostasis (`ecmfate diagnose` draws the same figure for any run)."""
+    input:
+        run=lambda wc: point_path(RECONSTRUCTION, **DIAGNOSTIC_FIGS[wc.diagfig]),
+        script="workflow/scripts/fig_diagnostics.py",
+        module=plot_module("diagnostics"),
+    output:
+        pdf="results/figures/diagnostics/{diagfig}.pdf",
+        png=report("results/figures/diagnostics/{diagfig}.png", caption="../report/fig_diagnostics.rst",
+                   category="Run diagnostics"),
+    log:
+        "logs/figures/diagnostics/{diagfig}.log",
+    params:
+        title=lambda wc: (f"{wc.diagfig}: " + ", ".join(f"{k} {v}" for k, v in DIAGNOSTIC_FIGS[wc.diagfig].items())),
+    conda:
+        "../../environment.yml"
+    script:
+        "../scripts/fig_diagnostics.py"

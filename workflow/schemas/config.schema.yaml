@@ -64,6 +64,9 @@ properties:
   region:
     enum: [wound, domain]
     default: wound
+  calibration:
+    description: the calibration study (config/calibration.yaml), checked by workflow/schemas/calibration.schema.yaml
+    type: object
   figures:
     type: object
     additionalProperties: false

@@ -1,0 +1,64 @@
+# ecmfate: the calibration study of issue 14 -- named model variants over the paper's anchor cases.
+#
+#   snakemake calibration --cores 2                                   # this file is read by default
+#   snakemake calibration --cores 2 --configfile config/calibration.yaml my-variants.yaml
+#
+# Outputs: results/calibration/<variant>/... (runs), results/calibration/runs.csv (one row per run and
+# region), results/calibration/summary.csv (one row per variant and case) and
+# results/calibration/summary.{pdf,png}. Nothing here touches the main grid's results.
+# Each variant is a set of ecmfate.params.Params overrides (passed as `--set NAME=VALUE`); its runs
+# live under its own name, so adding a variant plans only its own runs and renaming one reruns it.
+# The main config's `tissues` (chi_l, nu_d) and `model:` overrides apply; `base:` below comes next,
+# then the variant's `set:`. Numbers must be YAML numbers (1.0e-3, not 1e-3).
+#
+# Run time (estimate, one core per job; from the measured per-run times at paper size: homeostasis
+# ~6 s, reconstruction 13-20 s, plus ~10 % for the run diagnostics, ~2 s of start-up per job):
+#   one variant x one seed = 3 homeostases (regular, moderate, dynamic) + 3 injuries + 6
+#   reconstructions (+ quantifiers) = 12 jobs, ~20 + 3 + 6 x 18 + 24 ~ 155 core-s;
+#   variants without the cap keep ~650 cells (x ~1.5), t_homeostasis 80 adds ~20 s, the converged
+#   minimiser may cost x 2-5 (unmeasured: screen it first).
+#   screen (screen: true, 13 variants x 1 seed) ~ 13 x 155 + ~700 extra ~ 2700 core-s ~ 23 min on 2 cores;
+#   confirm (the `confirm` variants with seeds 2 and 3): ~ 2 x 155 = 310 core-s ~ 2.6 min per variant
+#   on 2 cores; three confirmed variants ~ 8 min. Screen + confirm of 3 ~ 31 min < 45 min on 2 cores.
+#   Full study without screening (screen: false): 13 x 3 x 155 + ~2100 ~ 8100 core-s ~ 68 min: too long
+#   for 2 cores in 45 min; screen first.
+
+calibration:
+  seeds: [1, 2, 3]
+  screen: true          # true: every variant runs seeds[0] only, except the `confirm` variants
+  confirm: [baseline]   # after the screen: list the promising variants here to run every seed
+  region: wound         # region of the quantifiers in the summary (wound | domain)
+  base: {}              # overrides shared by every variant
+
+  # The anchor cases: the four runs of Figs. 3-4, regular at P_f = 0 and moderate (0.25, 0.1).
+  cases:
+    fig3_I:      {tissue: regular,  nu_f: 0.25, P_f: 0.2, nu_D: 0.5, figure: "Fig. 3 (I): regeneration"}
+    fig3_II:     {tissue: regular,  nu_f: 2,    P_f: 0.5, nu_D: 0.5, figure: "Fig. 3 (II): scar"}
+    fig4_I:      {tissue: dynamic,  nu_f: 0.25, P_f: 0.2, nu_D: 0.5, figure: "Fig. 4 (I): regeneration"}
+    fig4_II:     {tissue: dynamic,  nu_f: 2,    P_f: 0.5, nu_D: 0.5, figure: "Fig. 4 (II): no scar"}
+    regular_Pf0: {tissue: regular,  nu_f: 0.25, P_f: 0,   nu_D: 0.5, figure: "Fig. 5: unstructured at P_f = 0"}
+    moderate_I:  {tissue: moderate, nu_f: 0.25, P_f: 0.1, nu_D: 0.5, figure: "Fig. 6: the only regeneration"}
+
+  variants:
+    # --- today's defaults
+    baseline: {set: {}, note: "today's defaults: global cell cap in both phases"}
+    # --- how the cell population is regulated
+    no_cap:   {set: {cell_population_cap: never}, note: "nu_a(X) alone (the paper's rule); ~650 cells"}
+    smooth_2: {set: {cell_population_cap: never, density_smoothing_length: 2.0},
+               note: "nu_a(X) alone on densities smoothed over 2 (about 1.5 lobule radii, 2.1 PIC boxes)"}
+    smooth_4: {set: {cell_population_cap: never, density_smoothing_length: 4.0},
+               note: "nu_a(X) alone on densities smoothed over 4 (4.2 PIC boxes)"}
+    # --- the homeostasis protocol
+    hom_80:   {set: {t_homeostasis: 80.0}, note: "homeostasis twice as long"}
+    seeded:   {set: {homeostasis_start: seeded}, note: "N_a cells present from t = 0 and growing"}
+    # --- the minimiser's convergence
+    energy_rtol_1e5: {set: {solver_energy_rtol: 1.0e-5}, note: "energy-stall test 10x tighter"}
+    converged: {set: {solver_method: lbfgs, solver_residual_rtol: 1.0e-3},
+                note: "L-BFGS to a relative KKT residual of 0.1 % (issue 12)"}
+    # --- mechanics
+    c1_1:     {set: {c1: 1.0}, note: "soft alignment of linked fibres"}
+    c1_20:    {set: {c1: 20.0}, note: "stiff alignment of linked fibres"}
+    W_constant: {set: {W_cell_law: constant}, note: "W~_k = W0 everywhere"}
+    no_repel_linked: {set: {repel_linked: false}, note: "linked fibre pairs do not repel"}
+    # --- the initial network
+    link0_20: {set: {initial_link_fraction: 0.2}, note: "initial network linked at 20 % instead of 40 %"}
