@@ -99,7 +99,7 @@ rule cal_summary:
         runs=cal_runs(),
         region=CAL_REGION,
         variants={k: (v.get("note", "") or "") for k, v in CAL_VARIANTS.items()},
-        sets={k: _cal_overrides(k) for k in CAL_VARIANTS},
+        sets={k: (v.get("set") or {}) for k, v in CAL_VARIANTS.items()},  # the variant's own overrides
     threads: 1
     conda:
         "../../environment.yml"
