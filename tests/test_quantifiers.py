@@ -287,12 +287,35 @@ def _in_wound_state():
     return tissue(X=hex_patch(), Y=Y, theta=th, phase="homeostasis", t=40.0)
 
 
-def test_upsilon_of_a_state_against_itself_is_zero():
-    T = _in_wound_state()
-    q = quantify(T, P, "wound")
-    assert upsilon(q, q, P) == 0.0
-    df = quantify_snapshots([T, T.with_phase("reconstruction", 41.0)], P)
-    assert (df["upsilon"] == 0.0).all() and (df["N_E"] == 1.0).all()
+def test_upsilon_is_zero_for_the_same_tissue_mirrored_shifted_and_relabelled():
+    """Upsilon compares what a tissue is, not how it is stored: the mirror image x -> -x (the wound
+    band is symmetric), a periodic shift along y (the band spans every y; the clusters straddle the
+    boundary y = +-y_max before or after it) and a relabelling of cells and fibres all give E, N_C,
+    A, N_E and Upsilon of the original, while one cell fewer in a cluster does not."""
+    rng = np.random.default_rng(5)
+    X = np.concatenate([hex_patch(3.0, L / 2 - 0.5), hex_patch(-2.0, -4.0, rings=1), chain(6, -8.0, 10.0),
+                        chain(4, 12.0, -3.0)])
+    Yb, tb = bundle(6, 1.0, L / 2 - 0.3)
+    Y = np.concatenate([Yb, rng.uniform(-L / 2, L / 2, (400, 2))])
+    th = np.concatenate([tb + 0.3, rng.uniform(-0.49 * np.pi, 0.49 * np.pi, 400)])
+    ref_t = tissue(X=X, Y=Y, theta=th)
+    ref = quantify(ref_t, P, "wound")
+    assert ref["E"] > 0 and ref["N_C"] > 0 and 0 < ref["A"] < 1 and ref["n_cells"] >= 20, ref
+    flip = np.array([-1.0, 1.0])
+    cp, fp = rng.permutation(len(X)), rng.permutation(len(Y))
+    variants = {
+        "mirrored": tissue(X=X * flip, Y=Y * flip, theta=-th),
+        "shifted": tissue(X=X + [0.0, 7.3], Y=Y + [0.0, 7.3], theta=th),
+        "relabelled": tissue(X=X[cp], Y=Y[fp], theta=th[fp]),
+    }
+    for name, T in variants.items():
+        q = quantify(T, P, "wound")
+        for k in ("n_cells", "n_fibers", "E", "N_C", "A"):
+            assert q[k] == pytest.approx(ref[k], abs=1e-12), (name, k, q[k], ref[k])
+        assert upsilon(q, ref, P) == pytest.approx(0.0, abs=1e-12), name
+    # a real change: the straddling patch loses one cell
+    fewer = quantify(tissue(X=X[1:], Y=Y, theta=th), P, "wound")
+    assert fewer["n_cells"] == ref["n_cells"] - 1 and upsilon(fewer, ref, P) > 0.01
 
 
 def test_upsilon_of_a_hand_made_scar():

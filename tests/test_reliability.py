@@ -686,7 +686,8 @@ def h5_differences(a: Path, b: Path) -> list[str]:
             def attrs(name, obj):
                 for k, v in obj.attrs.items():
                     if k == "provenance":
-                        v = {kk: vv for kk, vv in json.loads(v).items() if kk not in ("created", "git_commit")}
+                        v = {kk: vv for kk, vv in json.loads(v).items()
+                             if kk not in ("created", "git_commit", "numba_threads")}
                     out[f"{name}@{k}"] = repr(v)
             attrs("/", f)
 
@@ -924,18 +925,22 @@ def test_cores_1_equals_cores_2(smoke_run, tmp_path_factory):
     assert data_differences(ref, work, files) == []
 
 
-@pytest.mark.slow
-def test_numba_threads_1_and_2_give_identical_results(smoke_run, tmp_path):
-    """The same reconstruction (the workflow ran it with NUMBA_NUM_THREADS=1) with 2 threads."""
-    ref = smoke_run[0]
-    rel = "results/reconstruction/regular/nuf~2_Pf~0.5_nuD~0.5/seed~1.h5"
-    with h5py.File(ref / rel) as f:
-        argv = json.loads(f.attrs["provenance"])["command"][1:]
-    out = tmp_path / "rerun.h5"
-    argv[argv.index("-o") + 1] = str(out)
-    rc, _, err = run_cli(*argv, cwd=ref, extra_env={"NUMBA_NUM_THREADS": "2",
-                                                    "NUMBA_CACHE_DIR": str(ref / ".numba_cache")})
-    assert rc == 0, err
-    diffs = h5_differences(ref / rel, out)
+def test_numba_threads_1_and_2_give_identical_results(small, tmp_path):
+    """The same reconstruction in two processes with NUMBA_NUM_THREADS=1 and 2: the provenance
+    records each thread count (so the variable really reached numba), and every dataset and every
+    other attribute is identical."""
+    outs = {}
+    for n in (1, 2):
+        outs[n] = tmp_path / f"threads{n}.h5"
+        rc, _, err = run_cli("reconstruct", small["inj"], *REC, *SMALL, "-o", outs[n],
+                             extra_env={"NUMBA_NUM_THREADS": str(n)})
+        assert rc == 0, err
+    prov = {n: io.read_run(outs[n]).provenance for n in outs}
+    assert (prov[1]["numba_threads"], prov[2]["numba_threads"]) == (1, 2)
+    diffs = h5_differences(outs[1], outs[2])
     # the provenance differs only by the output path in the command line
-    assert [d for d in diffs if d != "/@provenance"] == [], diffs
+    assert diffs == ["/@provenance"], diffs
+    strip = [{k: v for k, v in p.items() if k not in ("created", "numba_threads", "command")} for p in prov.values()]
+    assert strip[0] == strip[1]
+    same = [[a for a in prov[n]["command"] if "threads" not in a] for n in (1, 2)]
+    assert same[0] == same[1]

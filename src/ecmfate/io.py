@@ -98,7 +98,8 @@ def _git_commit() -> str:
 
 def provenance(seed=None, command: Iterable[str] | None = None, **extra) -> dict:
     """Provenance record stored with every file (the ``created`` timestamp is the only
-    entry that differs between two identical runs)."""
+    entry that differs between two identical runs in the same environment; ``numba_threads``
+    records the thread count the run had)."""
     import h5py
     import numba
 
@@ -113,6 +114,7 @@ def provenance(seed=None, command: Iterable[str] | None = None, **extra) -> dict
         "numba": numba.__version__,
         "h5py": h5py.__version__,
         "platform": platform.platform(),
+        "numba_threads": numba.get_num_threads(),  # NUMBA_NUM_THREADS of the run
         "command": list(sys.argv if command is None else command),
         "seed": seed,
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
