@@ -33,7 +33,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
-from scipy.special import expit
 
 from .params import Params
 from .state import Tissue
@@ -50,9 +49,13 @@ __all__ = [
 def psi(z):
     """Smoothing function psi(z) = (1 + tanh z) / 2 (paper, "Fiber insemination").
 
-    Evaluated as the identical 1 / (1 + exp(-2 z)) (``scipy.special.expit``), which keeps full
-    relative precision in the lower tail where 1 + tanh z cancels."""
-    return expit(2.0 * np.asarray(z, float))
+    Evaluated as the identical logistic 1 / (1 + exp(-2 z)), written with e = exp(-2 |z|) <= 1 as
+    1 / (1 + e) for z >= 0 and e / (1 + e) for z < 0: no overflow, and full relative precision in
+    the lower tail where 1 + tanh z cancels (the same values as ``scipy.special.expit(2 z)`` to a
+    few ulp, without importing scipy.special, which costs each job ~0.4 s)."""
+    z = np.asarray(z, float)
+    e = np.exp(-2.0 * np.abs(z))
+    return np.where(z >= 0.0, 1.0 / (1.0 + e), e / (1.0 + e))
 
 
 def inverse_gradient_length(rho, grad_norm, rho0):
