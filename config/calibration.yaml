@@ -17,10 +17,11 @@
 #   reconstructions (+ quantifiers) = 12 jobs, ~20 + 3 + 6 x 18 + 24 ~ 155 core-s;
 #   variants without the cap keep ~650 cells (x ~1.5), t_homeostasis 80 adds ~20 s, the converged
 #   minimiser may cost x 2-5 (unmeasured: screen it first).
-#   screen (screen: true, 13 variants x 1 seed) ~ 13 x 155 + ~700 extra ~ 2700 core-s ~ 23 min on 2 cores;
+#   screen (screen: true, 13 variants x 1 seed, plus 2 one-case N_a-scan variants ~ 40 core-s each)
+#   ~ 13 x 155 + 2 x 40 + ~700 extra ~ 2800 core-s ~ 24 min on 2 cores;
 #   confirm (the `confirm` variants with seeds 2 and 3): ~ 2 x 155 = 310 core-s ~ 2.6 min per variant
-#   on 2 cores; three confirmed variants ~ 8 min. Screen + confirm of 3 ~ 31 min < 45 min on 2 cores.
-#   Full study without screening (screen: false): 13 x 3 x 155 + ~2100 ~ 8100 core-s ~ 68 min: too long
+#   on 2 cores; three confirmed variants ~ 8 min. Screen + confirm of 3 ~ 32 min < 45 min on 2 cores.
+#   Full study without screening (screen: false): 13 x 3 x 155 + ~2300 ~ 8300 core-s ~ 70 min: too long
 #   for 2 cores in 45 min; screen first.
 
 calibration:
@@ -48,6 +49,11 @@ calibration:
                note: "nu_a(X) alone on densities smoothed over 2 (about 1.5 lobule radii, 2.1 PIC boxes)"}
     smooth_4: {set: {cell_population_cap: never, density_smoothing_length: 4.0},
                note: "nu_a(X) alone on densities smoothed over 4 (4.2 PIC boxes)"}
+    # N_a against the smoothing length and the grid size (one regular case: the homeostasis is the point)
+    smooth_1: {set: {cell_population_cap: never, density_smoothing_length: 1.0}, cases: [fig3_I],
+               note: "N_a scan: smoothing over about one PIC box"}
+    smooth_4_N19: {set: {cell_population_cap: never, density_smoothing_length: 4.0, N_omega: 361}, cases: [fig3_I],
+                   note: "N_a scan: smoothing 4 on a 19 x 19 PIC grid"}
     # --- the homeostasis protocol
     hom_80:   {set: {t_homeostasis: 80.0}, note: "homeostasis twice as long"}
     seeded:   {set: {homeostasis_start: seeded}, note: "N_a cells present from t = 0 and growing"}

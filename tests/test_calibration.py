@@ -29,10 +29,14 @@ SMALL = {"seeds": [1, 2], "screen": True, "confirm": ["a"],
 def test_paper_calibration_plan():
     """config/calibration.yaml as shipped: every variant screened with seed 1, `confirm` with all seeds."""
     jobs = planned_jobs(ROOT, "calibration", "--forceall")
-    n_var_seeds = len(CAL["variants"]) + (len(CAL["seeds"]) - 1) * len(CAL.get("confirm", []))
-    tissues = {c["tissue"] for c in CAL["cases"].values()}
-    assert jobs["cal_homeostasis"] == n_var_seeds * len(tissues) == jobs["cal_injure"]
-    assert jobs["cal_reconstruct"] == n_var_seeds * len(CAL["cases"])
+    hom = rec = 0
+    for name, v in CAL["variants"].items():
+        seeds = len(CAL["seeds"]) if (not CAL["screen"] or name in CAL.get("confirm", [])) else 1
+        cases = v.get("cases") or list(CAL["cases"])
+        hom += seeds * len({CAL["cases"][c]["tissue"] for c in cases})
+        rec += seeds * len(cases)
+    assert jobs["cal_homeostasis"] == hom == jobs["cal_injure"] and jobs["cal_reconstruct"] == rec
+    assert CAL["screen"] and (hom, rec) == (47, 92)  # the plan the config header's time estimate is for
     assert jobs["cal_summary"] == 1 and jobs["cal_figure"] == 1
     assert "reconstruct" not in jobs and "homeostasis" not in jobs  # the main grid is not touched
     assert len(CAL["seeds"]) >= 3 and {"fig3_I", "fig3_II", "fig4_I", "fig4_II", "regular_Pf0", "moderate_I"} <= set(
