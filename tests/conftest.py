@@ -106,3 +106,25 @@ def read_only_dir(tmp_path):
                 subprocess.run(["chattr", "-i", str(folder)], capture_output=True)
             folder.chmod(0o755)
             shutil.rmtree(folder, ignore_errors=True)
+
+
+def independent_violations(tissue: Tissue, params: Params) -> tuple[float, float]:
+    """(max relative cell overlap, max link error / L_f) of ``tissue`` from all pairs in NumPy,
+    independent of the mechanics kernels: (R_i + R_j - |X_i - X_j|)^+ / (R_i + R_j) with the
+    minimal image, and |Y_k + ell_k omega_k - Y_m - ell_m omega_m| / L_f per link."""
+    from ecmfate.state import minimal_image
+
+    L = tissue.box_length
+    ov = 0.0
+    if tissue.n_cells > 1:
+        i, j = np.triu_indices(tissue.n_cells, 1)
+        d = minimal_image(tissue.X[j] - tissue.X[i], L)
+        s = tissue.R[i] + tissue.R[j]
+        ov = float(max(0.0, np.max((s - np.hypot(d[:, 0], d[:, 1])) / s)))
+    le = 0.0
+    if tissue.n_links:
+        k, m = tissue.pairs[:, 0], tissue.pairs[:, 1]
+        om = np.stack([np.cos(tissue.theta), np.sin(tissue.theta)], 1)
+        psi = minimal_image(tissue.Y[k] + tissue.ell[:, :1] * om[k] - tissue.Y[m] - tissue.ell[:, 1:] * om[m], L)
+        le = float(np.max(np.hypot(psi[:, 0], psi[:, 1])) / params.L_f)
+    return ov, le

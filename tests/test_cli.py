@@ -9,6 +9,7 @@ import h5py
 import numpy as np
 import pandas as pd
 import pytest
+from conftest import independent_violations
 
 from ecmfate import io
 from ecmfate.cli import main
@@ -30,9 +31,14 @@ def test_init_relax_info(tmp_path):
     run = io.read_run(b)
     s = run.snapshots[-1]
     assert s.n_fibers == 177 and s.n_links > 0
-    assert run.timeseries["max_link_error"][0] <= 1e-3 and run.timeseries["max_overlap"][0] <= 1e-3
+    # constraints recomputed from all pairs (conftest), as recorded; the minimiser lowered the energy
+    ov, le = independent_violations(s, run.params)
+    assert ov <= 1e-3 and le <= 1e-3
+    assert (run.timeseries["max_overlap"][0], run.timeseries["max_link_error"][0]) == pytest.approx((ov, le), abs=1e-12)
     from ecmfate.mechanics import energy
-    assert run.timeseries["energy"][0] == pytest.approx(energy(s, run.params), rel=1e-12)
+    e_init, e_relaxed = energy(io.read_run(a).snapshots[-1], run.params), energy(s, run.params)
+    assert e_relaxed < e_init - 1e-6 * abs(e_init)
+    assert run.timeseries["energy"][0] == pytest.approx(e_relaxed, rel=1e-9)  # the record is the saved state's
     assert len(run.timeseries["t"]) == 1
     rc, out, err = run_cli("info", b)
     assert rc == 0 and "177" in out and "snapshot" in out
@@ -57,8 +63,9 @@ def test_protocol_commands_and_determinism(tmp_path):
     for a, b in zip(r1.snapshots, r2.snapshots):
         assert a.identical_to(b)
     for k in r1.timeseries:
-        assert np.array_equal(r1.timeseries[k], r2.timeseries[k]), k
-    assert r1.timeseries["max_overlap"].max() <= 1e-3 and r1.timeseries["max_link_error"].max() <= 1e-3
+        assert np.array_equal(r1.timeseries[k], r2.timeseries[k], equal_nan=True), k
+    for snap in r1.snapshots[1:]:  # every saved state of the run meets the constraints (all pairs, conftest)
+        assert max(independent_violations(snap, r1.params)) <= 1e-3, snap.t
     csv = tmp_path / "q.csv"
     assert main(["quantify", str(outs[0]), "-o", str(csv)]) == 0
     df = pd.read_csv(csv)

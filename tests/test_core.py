@@ -293,3 +293,23 @@ def test_docs_name_every_default():
     text = (Path(__file__).resolve().parents[1] / "docs" / "model.md").read_text()
     missing = [r["name"] for r in parameter_table() if r["source"] == "default" and f"`{r['name']}`" not in text]
     assert not missing, missing
+
+
+def test_independent_constraint_helper_agrees_with_mechanics(small_params):
+    """conftest.independent_violations (all pairs, NumPy) against mechanics.constraint_violations on
+    random states with overlapping cells and displaced links, across the periodic boundary."""
+    from conftest import independent_violations
+
+    from ecmfate.mechanics import constraint_violations
+
+    rng = np.random.default_rng(3)
+    for seed in range(5):
+        t = random_tissue(small_params, seed=seed, n_cells=12)
+        L = t.box_length
+        t.X[0] = [0.5 * L - 0.05, rng.uniform(-1, 1)]  # cell 1 overlaps cell 0 across the boundary x = L/2
+        t.X[1] = t.X[0] + [0.8 * (t.R[0] + t.R[1]), 0.1]
+        t.X = wrap_positions(t.X + rng.normal(0.0, 0.05, t.X.shape), L)
+        t.Y = t.Y + rng.normal(0.0, 0.01, t.Y.shape)  # link errors
+        ov, le = independent_violations(t, small_params)
+        assert ov > 1e-3 and le > 1e-4
+        assert constraint_violations(t, small_params) == pytest.approx((ov, le), rel=1e-12, abs=1e-15)

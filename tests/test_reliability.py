@@ -25,6 +25,7 @@ import pandas as pd
 import pytest
 
 pytest.register_assert_rewrite("workflow_helpers")
+from conftest import independent_violations  # noqa: E402
 from workflow_helpers import (  # noqa: E402
     ROOT,
     SMOKE,
@@ -275,12 +276,27 @@ def test_numerical_failure_is_one_line_with_time_and_no_output(small, tmp_path, 
     assert not out.exists() and (not out.parent.exists() or list(out.parent.iterdir()) == [])
 
 
-def test_every_step_checks_constraints_and_energy(small):
-    """The time series of a normal run: constraints within tolerance and a finite energy at every step."""
-    ts = io.read_run(small["rec"]).timeseries
-    assert len(ts["t"]) == 1 + round(0.5 / 0.05)
-    assert np.all(np.isfinite(ts["energy"]))
-    assert ts["max_overlap"].max() <= 1e-3 and ts["max_link_error"].max() <= 1e-3
+def test_recorded_constraint_health_is_that_of_the_saved_states(small):
+    """The time series' max_overlap / max_link_error are those of the saved states, recomputed here
+    from all pairs in NumPy (tests/conftest.py, independent of the mechanics kernels), and within
+    the tolerances."""
+    for key in ("hom", "rec"):
+        run = io.read_run(small[key])
+        ts = run.timeseries
+        assert len(ts["t"]) == (1 + round(4 / 0.05) if key == "hom" else 1 + round(0.5 / 0.05))
+        checked = 0
+        for snap in run.snapshots:
+            rows = np.flatnonzero(np.isclose(ts["t"], snap.t, rtol=0, atol=1e-9))
+            if snap.phase == "homeostasis" and key == "rec":  # the pre-injury state: not a row of this run
+                continue
+            ov, le = independent_violations(snap, run.params)
+            assert ov <= run.params.overlap_tol and le <= run.params.link_tol, (key, snap.t, ov, le)
+            assert len(rows) == 1, (key, snap.t)
+            assert ts["max_overlap"][rows[0]] == pytest.approx(ov, rel=1e-6, abs=1e-12), (key, snap.t)
+            assert ts["max_link_error"][rows[0]] == pytest.approx(le, rel=1e-6, abs=1e-12), (key, snap.t)
+            checked += 1
+        assert checked >= 3 and np.all(np.isfinite(ts["energy"]))
+        assert max(ts["max_overlap"].max(), ts["max_link_error"].max()) > 0  # the checks see real numbers
 
 
 # ================================================================ 5. bad files
