@@ -140,6 +140,42 @@ def test_pairs_within_vs_brute(seed, cutoff):
     assert c == d
 
 
+def _pairs_by_images(P, L, cutoff):
+    """Independent all-pairs reference: the distance of i and j is the smallest over the 9
+    periodic images of j (no rounding formula)."""
+    out = set()
+    shifts = [(a * L, b * L) for a in (-1, 0, 1) for b in (-1, 0, 1)]
+    for i in range(len(P)):
+        for j in range(i + 1, len(P)):
+            d = min(math.hypot(P[j, 0] + sx - P[i, 0], P[j, 1] + sy - P[i, 1]) for sx, sy in shifts)
+            if d <= cutoff:
+                out.add((i, j))
+    return out
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_small_box_kernel_against_periodic_images(seed):
+    """Cut-offs above L/3 (fewer than 3 bins) go through the numba all-pairs kernel _pairs_brute:
+    compared with the 9-image distances on random states with agents on and near the seams, with
+    a buffer too small at first (the recount path of _collect)."""
+    from ecmfate import neighbours
+
+    rng_ = np.random.default_rng(seed)
+    L = float(rng_.uniform(3.0, 9.0))
+    cutoff = float(rng_.uniform(L / 3 + 1e-6, 0.49 * L))
+    P = rng_.uniform(-L / 2, L / 2, (60, 2))
+    P[:6, 0] = -L / 2  # on the seam
+    P[6:12, 1] = L / 2 - 1e-12
+    P = wrap_positions(P, L)
+    want = _pairs_by_images(P, L, cutoff)
+    assert neighbours._n_bins(L, cutoff) < 3 and 0 < len(want) < 60 * 59 // 2
+    got = pairs_within(P, L, cutoff)
+    assert {tuple(x) for x in got} == want and len(got) == len(want)
+    assert np.all(got[:, 0] < got[:, 1])
+    direct = neighbours._collect(neighbours._pairs_brute, (P, L, cutoff), 0.0)  # 64 rows: recounted
+    assert len(want) > 64 and {tuple(x) for x in direct} == want
+
+
 def test_pairs_small_box_and_errors():
     P = np.array([[0.0, 0.0], [1.0, 0.0], [-1.9, 0.0]])
     assert {tuple(x) for x in pairs_within(P, 4.0, 1.5)} == {(0, 1), (1, 2)}  # 1 -> 2 through the seam
