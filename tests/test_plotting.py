@@ -2,7 +2,8 @@
 
 Every figure function runs and saves non-empty PDF/PNG files; the selection, geometry and table
 logic is checked against hand-worked values; the workflow scripts are run with a stand-in
-``snakemake`` object; the report captions are rendered as Snakemake does (Jinja, then docutils).
+``snakemake`` object and, for three of them, by Snakemake itself; the report captions are
+rendered as Snakemake does (Jinja, then docutils).
 """
 
 from __future__ import annotations
@@ -530,6 +531,53 @@ def test_scripts_tables_and_upsilon_figures(tmp_path):
         _run_script("fig_appendix", tmp_path, output=_NL(pdf=str(out / "x.pdf"), png=str(out / "x.png")),
                     params={"model": {}}, wildcards={"appfig": "figA9"})
     assert "Traceback" in (tmp_path / "logs" / "fig_appendix.log").read_text()
+
+
+def test_scripts_under_real_snakemake(tmp_path):
+    """The scripts run by Snakemake itself (its own ``snakemake`` object: named input/output,
+    params, wildcards, log), through a small Snakefile of three rules of the workflow's shape."""
+    import subprocess
+    import sys
+
+    runs = _runs(tmp_path)
+    scripts = ROOT / "workflow" / "scripts"
+    tissues = {"regular": {"chi_l": 0.1, "nu_d": 1e-3}}
+    grid = {"tissue": ["regular"], "nu_f": [0.25], "P_f": [0.2], "nu_D": [0.5]}
+    (tmp_path / "Snakefile").write_text(f"""
+RUNS = {runs!r}
+rule all:
+    input: "out/t1.csv", "out/t1.md", "out/figA3_psi.pdf", "out/figA3_psi.png", "out/ups.csv"
+rule table1:
+    output: csv="out/t1.csv", md="out/t1.md"
+    params: model={{"c1": 4.0}}, tissues={tissues!r}, grid={grid!r}
+    log: "logs/table1.log"
+    script: "{scripts / 'table1.py'}"
+rule fig_appendix:
+    output: pdf="out/{{appfig}}.pdf", png="out/{{appfig}}.png"
+    params: model={{}}
+    log: "logs/{{appfig}}.log"
+    script: "{scripts / 'fig_appendix.py'}"
+rule upsilon_table:
+    input: csv=[r["path"] for r in RUNS]
+    output: "out/ups.csv"
+    params: runs=RUNS
+    log: "logs/upsilon_table.log"
+    script: "{scripts / 'upsilon_table.py'}"
+""")
+    env = {k: v for k, v in os.environ.items() if k not in ("VIRTUAL_ENV", "PYTHONHOME")}
+    proc = subprocess.run([str(Path(sys.executable).parent / "snakemake"), "--cores", "1", "--quiet", "all"],
+                          cwd=tmp_path, capture_output=True, text=True, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    out = tmp_path / "out"
+    t1 = pd.read_csv(out / "t1.csv").set_index("name")
+    assert str(t1.loc["c1", "value"]) == "4" and "default (not in the paper)" in (out / "t1.md").read_text()
+    assert "Table 1:" in (tmp_path / "logs" / "table1.log").read_text()
+    _check_saved([out / "figA3_psi.pdf", out / "figA3_psi.png"])
+    assert "figA3_psi written" in (tmp_path / "logs" / "figA3_psi.log").read_text()
+    table = pd.read_csv(out / "ups.csv")
+    assert len(table) == 3 and table["upsilon"].notna().all()
+    assert "3 rows" in (tmp_path / "logs" / "upsilon_table.log").read_text()
+    assert sorted(p.name for p in out.iterdir()) == ["figA3_psi.pdf", "figA3_psi.png", "t1.csv", "t1.md", "ups.csv"]
 
 
 def test_scripts_snapshot_figures_and_video(tmp_path, p_small):
