@@ -5,22 +5,10 @@ Upsilon = sqrt((dE/E0)^2 + (dA/A0)^2 + (dN_C/N_C0)^2 + (dN_E/N_E0)^2), dX = X(t_
 one row per run and region with columns tissue, chi_l, nu_d, nu_f, P_f, nu_D, seed, region,
 upsilon, N_E, n_links, n_links_pre, ...).
 
-Outcome reading of :func:`phase_map` (:func:`ecmfate.outcomes.classify_outcome`, the same rule as the
-claims report :mod:`ecmfate.claims`), after the three final states of
-the paper's Sec. 3.3 / Discussion: (i) regeneration: "same number of adipocytes and lobule-like
-clusters" = low Upsilon; (iii) scar: "the injured zone is filled with highly interconnected ...
-fibers with very few adipocytes" = large Upsilon with a cell deficit and a dense linked network;
-(ii) unstructured: the remaining large-Upsilon states ("same number of cells, no organisation").
-On the means over the seeds of one (tissue, nu_D*, nu_f*, P_f):
-
-* **regeneration** if Upsilon < ``regeneration_max`` (default 1: the normalisations E0, A0, N_C0,
-  N_E0 are "the difference of the quantifiers between a regular tissue and a scar", so Upsilon < 1
-  means the final tissue is closer to the pre-injury one than one regular-to-scar difference in
-  any single quantifier; it also implies |N_E - 1| < N_E0 = 0.2, the same number of cells to 20 %);
-* otherwise **scar** if N_E <= ``scar_cell_ratio`` (default 0.8 = 1 - N_E0: at least a 20 % cell
-  deficit) and n_links / n_links_pre >= ``scar_link_ratio`` (default 1: at least as many links
-  in the region as before the injury, i.e. a network at least as interconnected);
-* otherwise **unstructured**.
+Outcome reading of :func:`phase_map`: :func:`ecmfate.outcomes.classify_outcome` on the means over
+the seeds of one (tissue, nu_D*, nu_f*, P_f) (:func:`ecmfate.outcomes.outcome_table`), the one rule
+shared with the claims report (:mod:`ecmfate.claims`) and the calibration study; the rule and its
+reasons are in the docstring of :mod:`ecmfate.outcomes`.
 """
 
 from __future__ import annotations
