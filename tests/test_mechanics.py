@@ -283,7 +283,8 @@ def test_constraint_violations_and_projection(params):
 @pytest.fixture(scope="module")
 def relaxed(params):
     """A relaxed state: smaller tissue (side 10, 60 fibres, 4 cells) relaxed to stationarity."""
-    p = Params(domain_area=100.0, n_fibers=60, N_omega=100, solver_max_iter=3000, solver_energy_rtol=1e-8)
+    p = Params(domain_area=100.0, n_fibers=60, N_omega=100, solver_max_iter=3000, solver_energy_rtol=1e-8,
+               solver_residual_rtol=1e-4)
     t = random_tissue(p, seed=3, n_cells=4)
     out, info = M.relax(t, p)
     return p, t, out, info
@@ -294,6 +295,10 @@ def test_relax_from_random_state(relaxed):
     assert info.converged
     assert info.energy < 0.5 * info.energy_start
     assert info.energy == pytest.approx(M.energy(t, p), rel=1e-12)
+    # a real constrained minimum: the independent KKT twin (bounded least squares over all pairs)
+    # finds the gradient balanced by link and contact forces and support-edge subgradients
+    assert M.stationarity_reference(t, p) <= 1e-2
+    assert M.stationarity_reference(t0, p) > 0.3
     ov, le = M.constraint_violations(t, p)
     assert ov <= p.overlap_tol and le <= p.link_tol
     assert ov == pytest.approx(info.max_overlap, abs=1e-15) and le == pytest.approx(info.max_link_error, abs=1e-15)
@@ -311,8 +316,8 @@ def test_relax_from_perturbed_feasible_state(relaxed):
     linked = np.zeros(t.n_fibers, bool)
     linked[t.pairs.ravel()] = True
     free = np.flatnonzero(~linked)
-    pert.Y[free] += rng.normal(0, 1e-3, (len(free), 2))
-    pert.theta[free] += rng.normal(0, 1e-3, len(free))
+    pert.Y[free] += rng.normal(0, 1e-2, (len(free), 2))
+    pert.theta[free] += rng.normal(0, 1e-2, len(free))
     ov, le = M.constraint_violations(pert, p)
     assert ov <= p.solver_projection_tol_factor * p.overlap_tol and le <= p.solver_projection_trigger * p.link_tol
     out, info = M.relax(pert, p)
@@ -320,6 +325,11 @@ def test_relax_from_perturbed_feasible_state(relaxed):
     assert info.energy <= info.energy_start
     ov, le = M.constraint_violations(out, p)
     assert ov <= p.overlap_tol and le <= p.link_tol
+    # back to the minimum: the energy the perturbation added is removed (to 2 % of it), stationary
+    E_eq = M.energy(t, p)
+    assert info.energy_start - E_eq > 1e-3 * abs(E_eq)
+    assert info.energy - E_eq <= 1e-3 * (info.energy_start - E_eq)
+    assert M.stationarity_reference(out, p) <= 1e-2
     # a second relax changes almost nothing
     again, info2 = M.relax(out, p)
     assert _max_move(again, out) < 1e-3
@@ -327,16 +337,25 @@ def test_relax_from_perturbed_feasible_state(relaxed):
 
 
 def test_relax_grown_cells(relaxed):
-    """Cells grown by 1 % (overlaps beyond the tolerance) and jittered: constraints restored."""
+    """Cells grown by 10 % (overlaps beyond the tolerance, fibres inside the new supports) and
+    jittered: constraints restored, and the minimum found again."""
     p, _, t, _ = relaxed
     rng = np.random.default_rng(2)
     pert = t.copy()
-    pert.R *= 1.01
+    pert.R *= 1.1
     pert.X += rng.normal(0, 1e-3, pert.X.shape)
     out, info = M.relax(pert, p)
     ov, le = M.constraint_violations(out, p)
     assert ov <= p.overlap_tol and le <= p.link_tol
     assert info.iterations >= 1 and math.isfinite(info.energy)
+    # not only feasible: the energy the growth added is relaxed away (to 1 %), and the state is
+    # stationary by the independent KKT twin (the merely projected state is not)
+    projected = M.project_constraints(pert, p)
+    E_eq, E_proj = M.energy(t, p), M.energy(projected, p)
+    assert E_proj - E_eq > 0.05 * abs(E_eq)
+    assert info.energy - E_eq <= 0.01 * (E_proj - E_eq)
+    assert M.stationarity_reference(projected, p) > 0.3
+    assert M.stationarity_reference(out, p) <= 1e-2
 
 
 def test_relax_restores_constraints_from_infeasible_state(params):
@@ -361,7 +380,8 @@ def test_relax_computes_missing_strengths(params):
     t = _tissue(params, seed=10)
     t.W_cell[:] = np.nan
     out, _ = M.relax(t, params.replace(solver_max_iter=3))
-    np.testing.assert_allclose(out.W_cell, M.cell_fiber_strength(t, params))
+    np.testing.assert_allclose(out.W_cell, M.cell_fiber_strength_reference(t, params), rtol=1e-12)
+    assert out.W_cell.min() < out.W_cell.max()  # the local-alignment law, not a constant
 
 
 def _shifted(t, shift):
@@ -395,6 +415,7 @@ def test_relax_translation_invariance(params, relaxed):
     _assert_shifted(a, b, shift, 1e-9)
     # the warm path to convergence: a perturbed equilibrium (grown, jittered cells)
     p, _, eq, _ = relaxed
+    p = p.replace(solver_energy_atol=0.0)
     pert = eq.copy()
     pert.R *= 1.005
     pert.X += np.random.default_rng(3).normal(0, 1e-3, pert.X.shape)
@@ -513,12 +534,17 @@ def test_tangent_projection_matches_dense_reference(params):
     assert its > 0
     np.testing.assert_allclose(gY2, rY, atol=1e-7 * np.abs(gY).max())
     np.testing.assert_allclose(gth2, rth, atol=1e-7 * np.abs(gth).max())
-    # the projected step does not change Psi to first order: J M g_T = 0
-    b = np.empty((len(pairs), 2))
-    pk, pm, P = np.empty((len(pairs), 2)), np.empty((len(pairs), 2)), np.empty((len(pairs), 3))
-    M._links_geometry(t.theta, pairs, ell, w, pk, pm, P)
-    M._links_JM(pairs, ell, pk, pm, w, gY2, gth2, b, 0, len(pairs))
-    assert np.abs(b).max() < 1e-8 * np.abs(gY).max()
+    # the projected step does not change Psi to first order: d/de Psi(z - e M g_T) = 0 at e = 0,
+    # by central differences of Psi itself (evaluated in NumPy), not with the kernel's Jacobian
+    h = 1e-5
+
+    def psi_along(e):
+        return M.links_residual_reference(t.Y - e * gY2, t.theta - e * w * gth2, pairs, ell, t.box_length)
+
+    rate = (psi_along(h) - psi_along(-h)) / (2 * h)
+    rate_raw = (M.links_residual_reference(t.Y - h * gY, t.theta - h * w * gth, pairs, ell, t.box_length)
+                - M.links_residual_reference(t.Y + h * gY, t.theta + h * w * gth, pairs, ell, t.box_length)) / (2 * h)
+    assert np.abs(rate).max() < 1e-6 * np.abs(rate_raw).max()
     assert np.abs(gY2 - gY).max() > 1e-3  # the projection did something
 
 
@@ -558,3 +584,146 @@ def test_cell_projection_matches_reference(params):
     rX, rs, rw = M.project_cells_reference(X0, R, L, 1e-6, 300)
     assert sweeps == rs > 1 and w <= 1e-6
     np.testing.assert_allclose(minimal_image(X - rX, L), 0.0, atol=1e-12)
+
+
+# ------------------------------------------------------------------ twins of the remaining kernels
+def test_max_displacement_matches_reference():
+    rng = np.random.default_rng(30)
+    L = 7.0
+    P = rng.uniform(-L / 2, L / 2, (50, 2))
+    Q = wrap_positions(P + rng.normal(0, 0.4, P.shape), L)
+    Q[7] = wrap_positions((P[7] + [L / 2 - 0.01, 0.3])[None], L)[0]  # a move across the boundary
+    got = M._max_displacement(Q, P, L)
+    assert got == pytest.approx(M.max_displacement_reference(Q, P, L), rel=1e-14)
+    assert got == pytest.approx(max(np.hypot(*minimal_image(Q[i] - P[i], L)) for i in range(50)), rel=1e-14)
+    assert M._max_displacement(P, P, L) == 0.0
+
+
+def test_trial_step_and_directional_match_reference():
+    rng = np.random.default_rng(31)
+    L, n, m = 6.0, 9, 20
+    X, Y, th = rng.uniform(-3, 3, (n, 2)), rng.uniform(-3, 3, (m, 2)), rng.uniform(-1.5, 1.5, m)
+    gX, gY, gth = rng.normal(0, 30, (n, 2)), rng.normal(0, 30, (m, 2)), rng.normal(0, 30, m)
+    gX[0] = [1e-3, 0.0]  # some below the cap, some above
+    Xt, Yt, tht = np.empty_like(X), np.empty_like(Y), np.empty_like(th)
+    ok = M._trial_step(X, Y, th, gX, gY, gth, 2e-3, 2e-2, 0.05, 0.6, Xt, Yt, tht)
+    rX, rY, rth, rok = M.trial_step_reference(X, Y, th, gX, gY, gth, 2e-3, 2e-2, 0.05, 0.6)
+    assert ok and rok
+    np.testing.assert_allclose(Xt, rX, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(Yt, rY, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(tht, rth, rtol=0, atol=1e-15)
+    assert np.hypot(*(Yt - Y).T).max() == pytest.approx(0.05) and np.abs(tht - th).max() * 0.6 == pytest.approx(0.05)
+    s = M._directional(X, Y, th, wrap_positions(Xt, L), wrap_positions(Yt, L), tht, gX, gY, gth, L)
+    assert s == pytest.approx(M.directional_reference(X, Y, th, Xt, Yt, tht, gX, gY, gth, L), rel=1e-12)
+    gY[3, 0] = np.nan
+    assert not M._trial_step(X, Y, th, gX, gY, gth, 2e-3, 2e-2, 0.05, 0.6, Xt, Yt, tht)
+    assert not M.trial_step_reference(X, Y, th, gX, gY, gth, 2e-3, 2e-2, 0.05, 0.6)[3]
+
+
+def test_links_residual_and_newton_match_reference(params):
+    t = _linked_tissue(params, 23)
+    order, starts = M._link_clusters(t.pairs, t.n_fibers)
+    pairs, ell = t.pairs[order], t.ell[order]
+    rng = np.random.default_rng(1)
+    Y0 = t.Y + rng.normal(0, 0.01, t.Y.shape)
+    th0 = t.theta + rng.normal(0, 0.01, t.n_fibers)
+    L, w = t.box_length, params.solver_theta_factor
+    psi = np.empty((len(pairs), 2))
+    worst = M._links_residual(Y0, th0, pairs, ell, L, psi)
+    ref = M.links_residual_reference(Y0, th0, pairs, ell, L)
+    np.testing.assert_allclose(psi, ref, atol=1e-14)
+    assert worst == pytest.approx(np.hypot(*ref.T).max(), rel=1e-14)
+    assert M._links_sumsq(Y0, th0, pairs, ell, L) == pytest.approx(np.sum(ref**2), rel=1e-12)
+    # the Jacobian of the twin is the derivative of Psi (central differences)
+    J = M.links_jacobian_reference(th0, pairs, ell, t.n_fibers)
+    q = rng.normal(0, 1, 3 * t.n_fibers)
+    h = 1e-6
+    fd = (M.links_residual_reference(Y0 + h * q[:2 * t.n_fibers].reshape(-1, 2), th0 + h * q[2 * t.n_fibers:],
+                                     pairs, ell, L)
+          - M.links_residual_reference(Y0 - h * q[:2 * t.n_fibers].reshape(-1, 2), th0 - h * q[2 * t.n_fibers:],
+                                       pairs, ell, L)) / (2 * h)
+    np.testing.assert_allclose(J @ q, fd.ravel(), atol=1e-7)
+    # _links_update: (Y, theta) += sign M J^T lam
+    lam = rng.normal(0, 1, (len(pairs), 2))
+    pk, pm, P = np.empty((len(pairs), 2)), np.empty((len(pairs), 2)), np.empty((len(pairs), 3))
+    M._links_geometry(th0, pairs, ell, w, pk, pm, P)
+    Y, th = Y0.copy(), th0.copy()
+    M._links_update(pairs, ell, pk, pm, lam, np.zeros_like(Y), np.zeros_like(th), Y, th, w, -0.5)
+    Mw = np.concatenate([np.ones(2 * t.n_fibers), np.full(t.n_fibers, w)])
+    dq = -0.5 * Mw * (J.T @ lam.ravel())
+    np.testing.assert_allclose(Y, Y0 + dq[:2 * t.n_fibers].reshape(-1, 2), atol=1e-13)
+    np.testing.assert_allclose(th, th0 + dq[2 * t.n_fibers:], atol=1e-13)
+    # one Newton iteration, and the full projection, against the dense twin
+    for max_newton, atol in ((1, 1e-9), (50, 1e-8)):
+        Y, th = Y0.copy(), th0.copy()
+        nn, _, worst = M._project_links_newton(Y, th, pairs, ell, L, w, 1e-10, max_newton, 5000, starts)
+        rY, rth, rn, rworst = M.project_links_newton_reference(Y0, th0, pairs, ell, L, w, 1e-10, max_newton)
+        assert nn == rn
+        np.testing.assert_allclose(Y, rY, atol=atol)
+        np.testing.assert_allclose(th, rth, atol=atol)
+    assert worst <= 1e-10 and rworst <= 1e-10
+
+
+# ------------------------------------------------------------------ the stopping test (KKT residual)
+def test_stationarity_twin_hand_cases(params):
+    L = params.box_length
+    R = 0.5
+    g = 2 * math.sqrt(L_F**2 / 4 + (params.d0 + R) ** 2)
+    # one cell and one fibre well inside the support, no constraints: nothing cancels the gradient
+    t = _one_fibre_tissue(L, [0.0, 0.3], R, [0.0, 0.0], 0.0)
+    assert M.stationarity_reference(t, params) == pytest.approx(1.0, rel=1e-12)
+    assert M.stationarity_residual(t, params) == pytest.approx(1.0, rel=1e-12)
+    # on the fibre axis with d = g - delta/2 (inside the kink band): alpha = 0 is allowed, rho = 0,
+    # while grad W_delta itself (alpha = 1/4) is not zero: the cheap residual is an upper bound
+    a = 0.5 * (g - 0.5 * params.solver_kink_smoothing)
+    t = _one_fibre_tissue(L, [a, 0.0], R, [0.0, 0.0], 0.0)
+    assert M.stationarity_reference(t, params) == pytest.approx(0.0, abs=1e-12)
+    assert M.stationarity_residual(t, params) == pytest.approx(1.0, rel=1e-12)
+    # two touching cells pushed together by a fibre each: the contact multiplier takes the normal push
+    t = Tissue(box_length=L, X=np.array([[-0.5, 0.0], [0.5, 0.0]]), R=np.array([0.5, 0.5]), eta=np.zeros(2),
+               Y=np.array([[-1.2, 0.0], [1.2, 0.0]]), theta=np.array([np.pi / 2 - 1e-3, np.pi / 2 - 1e-3]),
+               W_cell=np.full(2, 12.0))
+    assert M.energy(t, params) > 0
+    assert M.stationarity_reference(t, params, gap_tol=-1.0) > 0.5  # without the contact: not stationary
+    rho_ref = M.stationarity_reference(t, params)
+    assert M.stationarity_residual(t, params) >= rho_ref - 1e-12
+
+
+@pytest.mark.parametrize("method", ["projected_gradient", "lbfgs"])
+def test_stationarity_residual_bounds_the_lsq_twin(relaxed, method):
+    """The minimiser's residual is an upper bound of the exact bounded least-squares KKT residual
+    of the twin, small at a converged state and large away from it; relax reports it."""
+    p, t0, _, _ = relaxed
+    q = p.replace(solver_method=method, solver_residual_rtol=1e-4, solver_energy_rtol=0.0, solver_energy_atol=0.0)
+    start = M.project_constraints(t0, q)
+    rho_s, ref_s = M.stationarity_residual(start, q), M.stationarity_reference(start, q)
+    assert ref_s <= rho_s * (1 + 1e-9) + 1e-12
+    assert ref_s > 0.3
+    loose, _ = M.relax(t0, q.replace(solver_max_iter=15))
+    assert M.stationarity_reference(loose, q) <= M.stationarity_residual(loose, q) * (1 + 1e-9) + 1e-12
+    out, info = M.relax(t0, q)
+    rho, ref = M.stationarity_residual(out, q), M.stationarity_reference(out, q)
+    assert ref <= rho * (1 + 1e-9) + 1e-12
+    assert info.residual == pytest.approx(rho, rel=0.05, abs=5e-6)  # up to the CG tolerance (solver_cg_rtol)
+    assert ref <= 1e-2 and rho <= (1e-4 if method == "lbfgs" else 1e-2)
+
+
+def test_lbfgs_relax_converges_and_is_deterministic(relaxed):
+    p, t0, ref_out, ref_info = relaxed
+    q = p.replace(solver_method="lbfgs", solver_residual_rtol=1e-3)
+    a, ia = M.relax(t0, q)
+    b, ib = M.relax(t0.copy(), q)
+    assert a.identical_to(b) and ia == ib
+    assert ia.converged and ia.residual <= 1e-3
+    assert M.stationarity_reference(a, q) <= 1e-3
+    assert abs(ia.energy - ref_info.energy) <= 1e-3 * abs(ref_info.energy)  # the PG reference at rtol 1e-8
+    ov, le = M.constraint_violations(a, q)
+    assert ov <= q.overlap_tol and le <= q.link_tol
+    assert ia.iterations < ref_info.iterations
+    # warm path: a growth step with the lists (and the L-BFGS memory) carried over
+    g = a.copy()
+    g.R = np.cbrt(g.R**3 + 7e-4)
+    c, ic = M.relax(g, q, ia.neighbour_lists)
+    assert ic.residual <= 1e-3 and ic.neighbour_lists is ia.neighbour_lists
+    with pytest.raises(ValueError, match="solver_method"):
+        M.relax(t0, q.replace(solver_method="newton"))

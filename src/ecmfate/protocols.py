@@ -83,7 +83,7 @@ def _refresh_cell_fiber_strength(tissue: Tissue, params: Params) -> None:
 
 # --------------------------------------------------------------------- recording
 _TS = ("t", "n_cells", "n_fibers", "n_links", "n_signals", "energy", "max_overlap", "max_link_error",
-       "relax_iterations")
+       "relax_iterations", "relax_residual")
 
 
 def _row(tissue: Tissue, info, params: Params) -> dict:
@@ -92,12 +92,13 @@ def _row(tissue: Tissue, info, params: Params) -> dict:
     if info is None:
         e = energy(tissue, params)
         ov, le = constraint_violations(tissue, params)
-        it = 0
+        it, res = 0, float("nan")
     else:
         e, ov, le, it = info.energy, info.max_overlap, info.max_link_error, info.iterations
+        res = info.residual
     return {"t": tissue.t, "n_cells": tissue.n_cells, "n_fibers": tissue.n_fibers, "n_links": tissue.n_links,
             "n_signals": tissue.n_signals, "energy": e, "max_overlap": ov, "max_link_error": le,
-            "relax_iterations": it}
+            "relax_iterations": it, "relax_residual": res}
 
 
 def _diag_row(tissue: Tissue, f, params: Params) -> dict:

@@ -66,9 +66,12 @@ from .constraints import (  # noqa: F401
                           _violations,
                           constraint_violations,
                           link_clusters_reference,
+                          links_jacobian_reference,
+                          links_residual_reference,
                           project_cells_reference,
                           project_constraints,
                           project_links_gs_reference,
+                          project_links_newton_reference,
                           tangent_projection_reference,
 )
 from .energy import (  # noqa: F401
@@ -85,7 +88,17 @@ from .energy import (  # noqa: F401
                           energy_and_gradient_reference,
                           energy_terms,
 )
-from .minimiser import RelaxError, RelaxInfo, _directional, _finite, _trial_step, _warm_mu, relax  # noqa: F401
+from .minimiser import (  # noqa: F401
+                          RelaxError,
+                          RelaxInfo,
+                          _directional,
+                          _finite,
+                          _trial_step,
+                          _warm_mu,
+                          directional_reference,
+                          relax,
+                          trial_step_reference,
+)
 from .neighbour_lists import (  # noqa: F401
                           NeighbourLists,
                           _build_arrays,
@@ -96,8 +109,10 @@ from .neighbour_lists import (  # noqa: F401
                           _rebuild,
                           _sorted_pairs,
                           build_neighbour_lists,
+                          max_displacement_reference,
                           update_neighbour_lists,
 )
+from .stationarity import _contact_nnls, _residual, stationarity_reference, stationarity_residual  # noqa: F401
 from .strength import _nematic_sums, cell_fiber_strength, cell_fiber_strength_reference  # noqa: F401
 
 __all__ = [
@@ -108,5 +123,7 @@ __all__ = [
     "cell_fiber_strength", "cell_fiber_strength_reference",
     "constraint_violations", "project_constraints", "relax",
     "link_clusters_reference", "tangent_projection_reference", "project_cells_reference",
-    "project_links_gs_reference",
+    "project_links_gs_reference", "project_links_newton_reference", "links_residual_reference",
+    "links_jacobian_reference", "trial_step_reference", "directional_reference", "max_displacement_reference",
+    "stationarity_residual", "stationarity_reference",
 ]

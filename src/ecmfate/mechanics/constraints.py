@@ -486,6 +486,58 @@ def tangent_projection_reference(theta, pairs, ell, w_th, gY, gth):
     return gT[:2 * m].reshape(m, 2), gT[2 * m:], mu.reshape(nl, 2)
 
 
+def links_residual_reference(Y, theta, pairs, ell, L):
+    """NumPy twin of :func:`_links_residual` / :func:`_links_sumsq`: Psi_c = Y_k - Y_m (minimal image)
+    + ell_km omega_k - ell_mk omega_m for every link c = (k, m). Returns Psi (nl, 2)."""
+    pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
+    k, f = pairs[:, 0], pairs[:, 1]
+    om = np.stack([np.cos(theta), np.sin(theta)], -1)
+    return minimal_image(Y[k] - Y[f], L) + ell[:, :1] * om[k] - ell[:, 1:] * om[f]
+
+
+def links_jacobian_reference(theta, pairs, ell, m):
+    """Dense J = dPsi/d(Y, theta) (2 nl x 3 m, columns: Y flattened, then theta)."""
+    nl = len(pairs)
+    J = np.zeros((2 * nl, 3 * m))
+    for c, (k, f) in enumerate(pairs):
+        for row in range(2):
+            J[2 * c + row, 2 * k + row] += 1.0
+            J[2 * c + row, 2 * f + row] -= 1.0
+        J[2 * c:2 * c + 2, 2 * m + k] += ell[c, 0] * np.array([-np.sin(theta[k]), np.cos(theta[k])])
+        J[2 * c:2 * c + 2, 2 * m + f] -= ell[c, 1] * np.array([-np.sin(theta[f]), np.cos(theta[f])])
+    return J
+
+
+def project_links_newton_reference(Y, theta, pairs, ell, L, w_th, tol, max_newton):
+    """Dense twin of :func:`_project_links_newton`: dq = -M J^T lam, (J M J^T + 1e-9 I) lam = Psi
+    solved directly, step halved (at most 30 times) until sum |Psi|^2 decreases, repeated until
+    max |Psi| <= tol or max_newton iterations. Returns (Y, theta, iterations, max |Psi|)."""
+    Y = np.array(Y, float)
+    theta = np.array(theta, float)
+    m = len(theta)
+    Mw = np.concatenate([np.ones(2 * m), np.full(m, w_th)])
+    psi = links_residual_reference(Y, theta, pairs, ell, L)
+    it = 0
+    while np.hypot(psi[:, 0], psi[:, 1]).max(initial=0.0) > tol and it < max_newton:
+        it += 1
+        J = links_jacobian_reference(theta, pairs, ell, m)
+        A = J @ (Mw[:, None] * J.T) + 1e-9 * np.eye(len(J))
+        dq = -Mw * (J.T @ np.linalg.solve(A, psi.ravel()))
+        f0 = float(np.sum(psi**2))
+        alpha = 1.0
+        for _ in range(30):
+            Yt = Y + alpha * dq[:2 * m].reshape(m, 2)
+            tht = theta + alpha * dq[2 * m:]
+            pt = links_residual_reference(Yt, tht, pairs, ell, L)
+            if float(np.sum(pt**2)) < f0:
+                Y, theta, psi = Yt, tht, pt
+                break
+            alpha *= 0.5
+        else:
+            break
+    return Y, theta, it, float(np.hypot(psi[:, 0], psi[:, 1]).max(initial=0.0))
+
+
 def project_cells_reference(X, R, L, tol, max_sweeps):
     """Python twin of :func:`_project_cells_kernel` over all pairs i < j in lexicographic order
     (the order of the sorted cell-cell list). Returns (X, sweeps, final relative overlap)."""

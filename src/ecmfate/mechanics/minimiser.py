@@ -12,7 +12,8 @@ from ..params import Params
 from ..state import Tissue
 from .constraints import _link_clusters, _project, _tangent_links, _violations, constraint_violations
 from .energy import _eval
-from .neighbour_lists import NeighbourLists, update_neighbour_lists
+from .neighbour_lists import NeighbourLists, _rebuild, update_neighbour_lists
+from .stationarity import _residual
 from .strength import cell_fiber_strength
 
 
@@ -43,6 +44,7 @@ class RelaxInfo:
     cg_iterations: int = 0
     step_scale: float = 1.0
     energy_smoothed: float = float("nan")
+    residual: float = float("nan")
     neighbour_lists: NeighbourLists | None = field(default=None, repr=False, compare=False)
 
 
@@ -99,6 +101,26 @@ def _directional(X, Y, th, Xt, Yt, tht, gX, gY, gth, L):
             s += gY[k, c] * d
         s += gth[k] * (tht[k] - th[k])
     return s
+
+
+def trial_step_reference(X, Y, th, gX, gY, gth, tau, tau_th, max_step, half_Lf):
+    """NumPy twin of :func:`_trial_step`: (Xt, Yt, tht, all finite)."""
+    def cap(d):
+        n = np.hypot(d[:, 0], d[:, 1])
+        f = np.where(n > max_step, max_step / np.where(n > 0, n, 1.0), 1.0)
+        return d * f[:, None]
+    dt = -tau_th * np.asarray(gth, float)
+    dt = np.where(np.abs(dt) * half_Lf > max_step, np.sign(dt) * max_step / half_Lf, dt)
+    Xt, Yt, tht = X + cap(-tau * gX), Y + cap(-tau * gY), th + dt
+    return Xt, Yt, tht, bool(np.all(np.isfinite(Xt)) and np.all(np.isfinite(Yt)) and np.all(np.isfinite(tht)))
+
+
+def directional_reference(X, Y, th, Xt, Yt, tht, gX, gY, gth, L):
+    """NumPy twin of :func:`_directional`: grad W . (z' - z), positions by the minimal image."""
+    from ..state import minimal_image
+
+    return float(np.sum(gX * minimal_image(Xt - X, L)) + np.sum(gY * minimal_image(Yt - Y, L))
+                 + np.sum(gth * (tht - th)))
 
 
 def _finite(*arrays) -> bool:
@@ -196,86 +218,271 @@ def relax(tissue: Tissue, params: Params, nl: NeighbourLists | None = None) -> t
     E = float(out[4])
     if not (math.isfinite(E) and _finite(X, Y, th)):
         raise RelaxError(f"relax: energy or positions are non-finite at the start (W = {energy_start})")
-    tau0 = params.solver_step
-    w_th = params.solver_theta_factor
-    max_step = params.solver_max_step
-    half_Lf = 0.5 * params.L_f
-    sigma = params.solver_armijo
     scale = min(max(nl.solver_scale, params.solver_min_step_factor), params.solver_step_max_factor)
-    has_links = len(pairs) > 0
     mu = _warm_mu(nl, pairs)
-    Xt = np.empty_like(X)
-    Yt = np.empty_like(Y)
-    tht = np.empty_like(th)
-    iterations = backtracks = cg_total = 0
-    converged = False
-    last_scale = scale
-    while iterations < params.solver_max_iter:
-        iterations += 1
-        gYr, gthr = gY, gth
-        if has_links:
-            gY, gth = gY.copy(), gth.copy()
-            cg_total += _tangent_links(th, pairs, ell, w_th, gY, gth, mu, params.solver_cg_rtol,
-                                       params.solver_cg_max_iter, starts)
-        accepted = False
-        first = True
-        while scale >= params.solver_min_step_factor:
-            tau = tau0 * scale
-            finite = _trial_step(X, Y, th, gX, gY, gth, tau, tau * w_th, max_step, half_Lf, Xt, Yt, tht)
-            if not finite:
-                raise RelaxError(f"relax: positions became non-finite at iteration {iterations} (step {tau:.3g})")
-            w_, ov_t, le_t = _project(Xt, R, Yt, tht, pairs, ell, L, params, nl, starts)
-            work += w_
-            out_t, gXt, gYt, gtht = _eval(Xt, R, Yt, tht, Wk, pairs, L, params, nl, True, delta)
-            Et = float(out_t[4])
-            if not math.isfinite(Et):
-                raise RelaxError(f"relax: energy or positions became non-finite at iteration {iterations} "
-                                 f"(W = {Et}, step {tau:.3g})")
-            # Armijo with the true directional derivative grad W_delta . (z' - z)
-            slope = _directional(X, Y, th, Xt, Yt, tht, gX, gYr, gthr, L)
-            if Et < E and Et <= E + sigma * min(slope, 0.0) and ov_t <= ov_ok and le_t <= le_ok:
-                accepted = True
-                break
-            backtracks += 1
-            first = False
-            scale *= 0.5
-        if not accepted:
-            gY, gth = gYr, gthr
-            converged = True  # no step length lowers the energy: stationary at step resolution
-            break
-        last_scale = scale
-        decrease = E - Et
-        X, Xt = Xt, X
-        Y, Yt = Yt, Y
-        th, tht = tht, th
-        gX, gY, gth = gXt, gYt, gtht
-        E = Et
-        Ex = float(out_t[0] + out_t[1] + out_t[2])
-        if Ex < E_best:
-            E_best = Ex
-            best = (X.copy(), Y.copy(), th.copy(), ov_t, le_t, Et)
-        # ratio of the actual to the predicted (linear) decrease
-        rho = decrease / (-slope) if slope < 0.0 else 0.0
-        # stall: a small decrease, unless the energy is concave along the step (rho > 1, e.g. a point
-        # leaving the ridge of a fibre segment, where the gradient vanishes but no minimum is near)
-        if decrease <= params.solver_energy_rtol * abs(E) + params.solver_energy_atol and rho <= 1.0:
-            converged = True
-            break
-        if first and rho > 0.5:
-            scale = min(2.0 * scale, params.solver_step_max_factor)
-        elif rho < 0.25:
-            scale *= 0.5
-    nl.solver_scale = max(min(scale, last_scale), last_scale / 2)  # a step length that worked
-    nl.solver_mu = (pairs.copy(), mu)
+    ctx = _Ctx(X=X, R=R, Y=Y, th=th, Wk=Wk, pairs=pairs, ell=ell, starts=starts, L=L, params=params, nl=nl,
+               mu=mu, ov_ok=ov_ok, le_ok=le_ok, E=E, gX=gX, gY=gY, gth=gth, best=best, E_best=E_best,
+               scale=scale, work=work)
+    if params.solver_method == "projected_gradient":
+        _loop_projected_gradient(ctx)
+    elif params.solver_method == "lbfgs":
+        _loop_lbfgs(ctx)
+    else:
+        raise ValueError(f"params.solver_method must be 'projected_gradient' or 'lbfgs', got {params.solver_method!r}")
+    best = ctx.best
+    if ctx.rho_best is None:  # the residual of the returned iterate was not computed in the loop
+        Xb, Yb, thb = best[0], best[1], best[2]
+        if not nl.is_valid(Xb, Yb, R, L, params):
+            _rebuild(nl, Xb, Yb, R, L, params)
+        _, gXb, gYb, gthb = _eval(Xb, R, Yb, thb, Wk, pairs, L, params, nl, True, delta)
+        ctx.rho_best, *_ = _residual(Xb, R, Yb, thb, gXb, gYb, gthb, pairs, ell, starts, L, params, nl, mu.copy())
+    nl.solver_scale = ctx.scale_out
+    nl.solver_mu = (pairs.copy(), ctx.mu)
     t.X, t.Y, t.theta = best[0], best[1], best[2]
     t.canonicalise()
     ov, le = constraint_violations(t, params)
     if ov > params.overlap_tol or le > params.link_tol:
         raise RelaxError(
-            f"relax: constraints still violated after {iterations} iterations: max relative overlap {ov:.3g} "
+            f"relax: constraints still violated after {ctx.iterations} iterations: max relative overlap {ov:.3g} "
             f"(tol {params.overlap_tol:.3g}), max link error |Psi|/L_f {le:.3g} (tol {params.link_tol:.3g})")
-    info = RelaxInfo(iterations=iterations, energy_start=energy_start, energy=E_best, max_overlap=ov,
-                     max_link_error=le, neighbour_rebuilds=nl.rebuilds - rebuilds0, converged=converged,
-                     backtracks=backtracks, projection_work=work, cg_iterations=cg_total, step_scale=scale,
-                     energy_smoothed=best[5], neighbour_lists=nl)
+    info = RelaxInfo(iterations=ctx.iterations, energy_start=energy_start, energy=ctx.E_best, max_overlap=ov,
+                     max_link_error=le, neighbour_rebuilds=nl.rebuilds - rebuilds0, converged=ctx.converged,
+                     backtracks=ctx.backtracks, projection_work=ctx.work, cg_iterations=ctx.cg_total,
+                     step_scale=ctx.scale, energy_smoothed=best[5], residual=float(ctx.rho_best),
+                     neighbour_lists=nl)
     return t, info
+
+
+@dataclass
+class _Ctx:
+    """State shared by relax and its loops (the current iterate, its gradient, the best iterate)."""
+
+    X: np.ndarray
+    R: np.ndarray
+    Y: np.ndarray
+    th: np.ndarray
+    Wk: np.ndarray
+    pairs: np.ndarray
+    ell: np.ndarray
+    starts: np.ndarray
+    L: float
+    params: Params
+    nl: NeighbourLists
+    mu: np.ndarray
+    ov_ok: float
+    le_ok: float
+    E: float
+    gX: np.ndarray
+    gY: np.ndarray
+    gth: np.ndarray
+    best: tuple
+    E_best: float
+    scale: float
+    work: int = 0
+    iterations: int = 0
+    backtracks: int = 0
+    cg_total: int = 0
+    converged: bool = False
+    rho_best: float | None = None
+    rho_cur: float | None = None
+    best_is_current: bool = True
+    scale_out: float = 1.0
+
+
+def _try(c: _Ctx, dX, dY, dth, tau, tau_th):
+    """Trial z' = P(z - tau dX, ...) (capped, projected); returns (accepted, Xt, Yt, tht, out, grads, slope)."""
+    p = c.params
+    Xt = np.empty_like(c.X)
+    Yt = np.empty_like(c.Y)
+    tht = np.empty_like(c.th)
+    finite = _trial_step(c.X, c.Y, c.th, dX, dY, dth, tau, tau_th, p.solver_max_step, 0.5 * p.L_f, Xt, Yt, tht)
+    if not finite:
+        raise RelaxError(f"relax: positions became non-finite at iteration {c.iterations} (step {tau:.3g})")
+    w_, ov_t, le_t = _project(Xt, c.R, Yt, tht, c.pairs, c.ell, c.L, p, c.nl, c.starts)
+    c.work += w_
+    out_t, gXt, gYt, gtht = _eval(Xt, c.R, Yt, tht, c.Wk, c.pairs, c.L, p, c.nl, True, p.solver_kink_smoothing)
+    Et = float(out_t[4])
+    if not math.isfinite(Et):
+        raise RelaxError(f"relax: energy or positions became non-finite at iteration {c.iterations} "
+                         f"(W = {Et}, step {tau:.3g})")
+    # Armijo with the true directional derivative grad W_delta . (z' - z)
+    slope = _directional(c.X, c.Y, c.th, Xt, Yt, tht, c.gX, c.gY, c.gth, c.L)
+    ok = Et < c.E and Et <= c.E + p.solver_armijo * min(slope, 0.0) and ov_t <= c.ov_ok and le_t <= c.le_ok
+    return ok, (Xt, Yt, tht, out_t, gXt, gYt, gtht, ov_t, le_t, Et, slope)
+
+
+def _accept(c: _Ctx, trial) -> float:
+    """Move to the accepted trial; keep the best exact-W iterate. Returns the energy decrease."""
+    Xt, Yt, tht, out_t, gXt, gYt, gtht, ov_t, le_t, Et, _ = trial
+    decrease = c.E - Et
+    c.rho_cur = None
+    c.X, c.Y, c.th = Xt, Yt, tht
+    c.gX, c.gY, c.gth = gXt, gYt, gtht
+    c.E = Et
+    Ex = float(out_t[0] + out_t[1] + out_t[2])
+    if Ex < c.E_best:
+        c.E_best = Ex
+        c.best = (c.X.copy(), c.Y.copy(), c.th.copy(), ov_t, le_t, Et)
+        c.best_is_current = True
+        c.rho_best = None
+    else:
+        c.best_is_current = False
+    return decrease
+
+
+def _stationary(c: _Ctx):
+    """Relative KKT residual at the current iterate (:mod:`.stationarity`); the reduced gradient."""
+    rho, rX, gTY, gTth = _residual(c.X, c.R, c.Y, c.th, c.gX, c.gY, c.gth, c.pairs, c.ell, c.starts, c.L,
+                                   c.params, c.nl, c.mu)
+    if c.best_is_current:
+        c.rho_best = rho
+    c.rho_cur = rho
+    return rho, rX, gTY, gTth
+
+
+def _loop_projected_gradient(c: _Ctx) -> None:
+    """The reference method: steps along -M g_T (tangent-projected gradient), Armijo backtracking,
+    step length adapted from the ratio of actual to predicted decrease (see :func:`relax`)."""
+    p = c.params
+    tau0, w_th = p.solver_step, p.solver_theta_factor
+    scale = c.scale
+    last_scale = scale
+    while c.iterations < p.solver_max_iter:
+        c.iterations += 1
+        rho, _, gTY, gTth = _stationary(c)
+        if rho <= p.solver_residual_rtol:
+            c.converged = True
+            break
+        accepted = False
+        first = True
+        while scale >= p.solver_min_step_factor:
+            tau = tau0 * scale
+            ok, trial = _try(c, c.gX, gTY, gTth, tau, tau * w_th)
+            if ok:
+                accepted = True
+                break
+            c.backtracks += 1
+            first = False
+            scale *= 0.5
+        if not accepted:
+            c.converged = True  # no step length lowers the energy: stationary at step resolution
+            break
+        last_scale = scale
+        slope = trial[-1]
+        decrease = _accept(c, trial)
+        rho_lin = decrease / (-slope) if slope < 0.0 else 0.0  # actual / predicted (linear) decrease
+        # stall: a small decrease, unless the energy is concave along the step (rho > 1, e.g. a point
+        # leaving the ridge of a fibre segment, where the gradient vanishes but no minimum is near)
+        if decrease <= p.solver_energy_rtol * abs(c.E) + p.solver_energy_atol and rho_lin <= 1.0:
+            c.converged = True
+            break
+        if first and rho_lin > 0.5:
+            scale = min(2.0 * scale, p.solver_step_max_factor)
+        elif rho_lin < 0.25:
+            scale *= 0.5
+    c.scale = scale
+    c.scale_out = max(min(scale, last_scale), last_scale / 2)  # a step length that worked
+
+
+def _loop_lbfgs(c: _Ctx) -> None:
+    """L-BFGS on the KKT-reduced gradient r = (contact-reduced g_X, tangent-projected g_Y, g_theta)
+    (the residual of :mod:`.stationarity`): direction d = -H r by the two-loop recursion over the
+    last solver_lbfgs_memory pairs (s = z_{k+1} - z_k after projection, y = r_{k+1} - r_k), kept
+    only when s.y > 0, initial matrix H0 = gamma M with gamma = s.y / y.M y (first step: the
+    warm-started projected-gradient step tau). Trial z' = P(z + alpha d) with alpha = 1, 1/2, ...,
+    every displacement capped at solver_max_step, accepted by the same Armijo and feasibility test
+    as the reference method; a failed line search restarts from the scaled gradient once. Stops
+    when the relative residual <= solver_residual_rtol, when no step lowers W_delta, or after
+    solver_max_iter iterations. The memory is kept in ``nl`` as the warm start of the next relax
+    (same numbers of agents)."""
+    p = c.params
+    n, m = len(c.X), len(c.Y)
+    key = (n, m)
+    w_th = p.solver_theta_factor
+    Mw = np.concatenate([np.ones(2 * n + 2 * m), np.full(m, w_th)])
+    hist = list(c.nl.solver_history[1]) if c.nl.solver_history[0] == key else []
+    gamma = c.nl.solver_gamma if c.nl.solver_history[0] == key and c.nl.solver_gamma > 0 else p.solver_step * c.scale
+    r_prev = None
+    s_prev = None
+    L = c.L
+    mu_d = np.zeros((len(c.pairs), 2))
+    while c.iterations < p.solver_max_iter:
+        c.iterations += 1
+        rho, rX, gTY, gTth = _stationary(c)
+        if rho <= p.solver_residual_rtol:
+            c.converged = True
+            break
+        r = np.concatenate([rX.ravel(), gTY.ravel(), gTth])
+        if r_prev is not None:
+            y = r - r_prev
+            sy = float(s_prev @ y)
+            if sy > 1e-12 * math.sqrt(float(s_prev @ s_prev) * float(y @ y)):
+                hist.append((s_prev, y, 1.0 / sy))
+                if len(hist) > p.solver_lbfgs_memory:
+                    hist.pop(0)
+                gamma = sy / float(y @ (Mw * y))
+        accepted = False
+        for attempt in range(2):
+            d = _two_loop(r, hist, gamma, Mw)
+            if attempt == 1 or float(r @ d) <= 0.0:
+                hist = []
+                d = (p.solver_step * c.scale) * Mw * r
+            dX = d[:2 * n].reshape(n, 2)
+            dY = d[2 * n:2 * n + 2 * m].reshape(m, 2)
+            dth = d[2 * n + 2 * m:]
+            if len(c.pairs):  # keep the step in the tangent space of the links: d <- M P_T M^-1 d
+                dth /= w_th
+                c.cg_total += _tangent_links(c.th, c.pairs, c.ell, w_th, dY, dth, mu_d, p.solver_cg_rtol,
+                                             p.solver_cg_max_iter, c.starts)
+                dth *= w_th
+            alpha = 1.0
+            while alpha >= p.solver_min_step_factor:
+                ok, trial = _try(c, dX, dY, dth, alpha, alpha)
+                if ok:
+                    accepted = True
+                    break
+                c.backtracks += 1
+                alpha *= 0.5
+            if accepted or not hist:
+                break
+        if not accepted:
+            c.converged = True  # no step length lowers the energy: stationary at step resolution
+            break
+        Xt, Yt, tht = trial[0], trial[1], trial[2]
+        sX = Xt - c.X
+        sY = Yt - c.Y
+        sX -= L * np.floor(sX / L + 0.5)
+        sY -= L * np.floor(sY / L + 0.5)
+        s_prev = np.concatenate([sX.ravel(), sY.ravel(), tht - c.th])
+        r_prev = r
+        _accept(c, trial)
+    # the stationary point of W_delta is the result (not the lowest exact W met on the way: that
+    # iterate may be far from stationary; the two differ by at most W~ delta / (4 g) per shell term)
+    Ex = _exact(c)
+    c.best = (c.X.copy(), c.Y.copy(), c.th.copy(), 0.0, 0.0, c.E)
+    c.E_best = Ex
+    c.best_is_current = True
+    c.rho_best = c.rho_cur
+    c.nl.solver_history = (key, tuple(hist))
+    c.nl.solver_gamma = gamma
+    c.scale_out = c.scale
+
+
+def _exact(c: _Ctx) -> float:
+    out, *_ = _eval(c.X, c.R, c.Y, c.th, c.Wk, c.pairs, c.L, c.params, c.nl, False, 0.0)
+    return float(out[0] + out[1] + out[2])
+
+
+def _two_loop(r, hist, gamma, Mw):
+    """d = H r by the L-BFGS two-loop recursion with H0 = gamma M (returns the step to subtract)."""
+    q = r.copy()
+    a = []
+    for s, y, rh in reversed(hist):
+        ai = rh * float(s @ q)
+        q -= ai * y
+        a.append(ai)
+    d = gamma * Mw * q
+    for (s, y, rh), ai in zip(hist, reversed(a)):
+        b = rh * float(y @ d)
+        d += (ai - b) * s
+    return d

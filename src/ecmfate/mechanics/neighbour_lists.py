@@ -39,6 +39,14 @@ def _max_displacement(P, Pref, L):
     return math.sqrt(best)
 
 
+def max_displacement_reference(P, Pref, L):
+    """NumPy twin of :func:`_max_displacement`."""
+    from ..state import minimal_image
+
+    d = minimal_image(np.asarray(P, float) - Pref, L)
+    return float(np.hypot(d[:, 0], d[:, 1]).max(initial=0.0))
+
+
 def _sorted_pairs(p: np.ndarray, n_second: int) -> np.ndarray:
     if len(p) == 0:
         return np.zeros((0, 2), np.int64)
@@ -77,6 +85,8 @@ class NeighbourLists:
     rebuilds: int = 1
     solver_scale: float = 1.0
     solver_mu: tuple = field(default_factory=lambda: (np.zeros((0, 2), np.int64), np.zeros((0, 2))), repr=False)
+    solver_history: tuple = field(default=((0, 0), ()), repr=False)
+    solver_gamma: float = 0.0
     _ff_links: np.ndarray = field(default=None, repr=False)
     _ff_on: np.ndarray = field(default=None, repr=False)
 

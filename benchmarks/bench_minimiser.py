@@ -1,0 +1,232 @@
+"""Benchmark of the minimisers of ``mechanics.relax`` (issue 12) on the relaxations of real time steps.
+
+    python benchmarks/bench_minimiser.py [--steps 12] [--refs 6] [--recon] [--scale16]
+
+1. Runs a paper-size homeostasis (regular tissue, seed 1) and the first 6 t_ref of a
+   reconstruction (nu_f* 2, P_f 0.5, as ``bench_protocols.py``) and records the input of
+   ``relax`` for ``--steps`` consecutive time steps at the end of the homeostasis and at t = 5 t_ref
+   of the reconstruction (cached in benchmarks/out/minimiser_states.pkl).
+2. For each method x tolerance, relaxes those inputs in sequence with the neighbour lists (and
+   warm start) carried from step to step, as the protocols do, and reports the median wall time
+   per step, the median and largest relative KKT residual (``RelaxInfo.residual``, the minimiser's
+   own upper bound of :func:`ecmfate.mechanics.stationarity_reference`) and the largest relative
+   excess of the exact energy over a very tight relax (L-BFGS to residual 1e-6) from the same
+   input, over the first ``--refs`` steps.
+3. ``--recon``: wall time of one full 80 t_ref reconstruction per method (the protocol benchmark's).
+4. ``--scale16``: one growth step (R^3 += 7e-4) on the 1x and 16x states of bench_mechanics
+   (fresh random and tiled), ms per step at the same tolerance, and the ratio.
+
+Wall clock on one core (numba kernels are serial); the machine may be shared: medians.
+Writes benchmarks/out/minimiser.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import pickle
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+
+from ecmfate import mechanics, protocols  # noqa: E402
+from ecmfate.params import Params  # noqa: E402
+
+OUT = Path(__file__).parent / "out"
+
+CONFIGS = [  # (label, overrides)
+    ("projected_gradient, energy rtol 1e-4 (before issue 12)",
+     dict(solver_method="projected_gradient", solver_energy_rtol=1e-4, solver_residual_rtol=0.0)),
+    ("projected_gradient, energy rtol 1e-4 or residual 0.01",
+     dict(solver_method="projected_gradient", solver_energy_rtol=1e-4, solver_residual_rtol=0.01)),
+    ("projected_gradient, residual 0.01",
+     dict(solver_method="projected_gradient", solver_energy_rtol=0.0, solver_energy_atol=0.0,
+          solver_residual_rtol=0.01, solver_max_iter=2000)),
+    ("lbfgs, residual 0.03", dict(solver_method="lbfgs", solver_residual_rtol=0.03)),
+    ("lbfgs, residual 0.01", dict(solver_method="lbfgs", solver_residual_rtol=0.01)),
+    ("lbfgs, residual 0.003", dict(solver_method="lbfgs", solver_residual_rtol=0.003)),
+]
+TIGHT = dict(solver_method="lbfgs", solver_residual_rtol=1e-6, solver_max_iter=20000)
+
+
+def base_params() -> Params:
+    return Params(chi_l=0.1, nu_d=1e-3)
+
+
+def warm_jit(p: Params) -> None:
+    tiny = p.replace(domain_area=144.0, n_fibers=177, N_omega=144, n_cells_target=21, t_homeostasis=0.1,
+                     t_reconstruction=0.1)
+    for meth in ("projected_gradient", "lbfgs"):
+        q = tiny.replace(solver_method=meth)
+        h = protocols.homeostasis(q, 0)
+        protocols.reconstruct(*protocols.injure(h.snapshots[-1], q), q, 0)
+
+
+def capture(p: Params, steps: int) -> dict:
+    """Inputs of relax for `steps` consecutive steps at the end of the homeostasis and at t = 5 of a
+    reconstruction (run with the default minimiser)."""
+    path = OUT / "minimiser_states.pkl"
+    if path.exists():
+        with open(path, "rb") as f:
+            got = pickle.load(f)
+        if len(got["homeostasis"]) >= steps:
+            return got
+    inner = mechanics.relax
+    rec = {"k": 0, "lo": 0, "hi": 0, "keep": []}
+
+    def wrapped(tissue, params, nl=None):
+        if rec["lo"] <= rec["k"] < rec["hi"]:
+            rec["keep"].append(tissue.copy())
+        rec["k"] += 1
+        return inner(tissue, params, nl)
+
+    mechanics.relax = wrapped
+    try:
+        n_h = round(p.t_homeostasis / p.dt)
+        rec.update(k=0, lo=n_h - steps, hi=n_h, keep=[])
+        hom = protocols.homeostasis(p, 1)
+        states_h = rec["keep"]
+        q = p.replace(nu_f=2.0, P_f=0.5, t_reconstruction=6.0)
+        pre, inj = protocols.injure(hom.snapshots[-1], q)
+        k5 = round(5.0 / q.dt)
+        rec.update(k=0, lo=k5, hi=k5 + steps, keep=[])
+        protocols.reconstruct(pre, inj, q, 1)
+        states_r = rec["keep"]
+    finally:
+        mechanics.relax = inner
+    got = {"homeostasis": states_h, "reconstruction": states_r}
+    OUT.mkdir(exist_ok=True)
+    with open(path, "wb") as f:
+        pickle.dump(got, f)
+    return got
+
+
+def run_chain(states, p: Params):
+    nl = None
+    times, res, outs = [], [], []
+    for s in states:
+        t0 = time.perf_counter()
+        out, info = mechanics.relax(s, p, nl)
+        times.append(time.perf_counter() - t0)
+        nl = info.neighbour_lists
+        res.append(info.residual)
+        outs.append((info.energy, info.iterations))
+    return times, res, outs
+
+
+def bench_steps(p: Params, states: dict, refs: int) -> list[str]:
+    lines = ["| state | method, stopping test | ms per step (median) | iterations (median) | residual median / max "
+             "| energy excess over tight relax (max, %) |", "|---|---|---|---|---|---|"]
+    tight_E = {}
+    for name, sts in states.items():
+        tight_E[name] = [mechanics.relax(s, p.replace(**TIGHT))[1].energy for s in sts[:refs]]
+    for name, sts in states.items():
+        for label, over in CONFIGS:
+            q = p.replace(**over)
+            run_chain(sts[:2], q)  # warm-up
+            times, res, outs = run_chain(sts, q)
+            exc = max((outs[i][0] - tight_E[name][i]) / abs(tight_E[name][i]) for i in range(min(refs, len(sts))))
+            lines.append(f"| {name} | {label} | {1e3 * statistics.median(times):.2f} | "
+                         f"{statistics.median(o[1] for o in outs):.0f} | "
+                         f"{statistics.median(res):.4f} / {max(res):.4f} | "
+                         f"{100 * exc:+.3f} |")
+            print(lines[-1], flush=True)
+    return lines
+
+
+def bench_recon(p: Params, methods) -> list[str]:
+    hom = protocols.homeostasis(p, 1)
+    lines = ["| minimiser | reconstruction 80 t_ref wall (s) | in relax (s) | relax residual median / max | "
+             "final cells / fibres / links |", "|---|---|---|---|---|"]
+    for label, over in methods:
+        q = p.replace(nu_f=2.0, P_f=0.5, **over)
+        pre, inj = protocols.injure(hom.snapshots[-1], q)
+        inner = mechanics.relax
+        acc = [0.0]
+
+        def wrapped(*a, inner=inner, acc=acc, **k):
+            t0 = time.perf_counter()
+            try:
+                return inner(*a, **k)
+            finally:
+                acc[0] += time.perf_counter() - t0
+
+        mechanics.relax = wrapped
+        try:
+            t0 = time.perf_counter()
+            rec = protocols.reconstruct(pre, inj, q, 1)
+            wall = time.perf_counter() - t0
+        finally:
+            mechanics.relax = inner
+        r = rec.timeseries["relax_residual"][1:]
+        s = rec.snapshots[-1]
+        lines.append(f"| {label} | {wall:.1f} | {acc[0]:.1f} | {np.nanmedian(r):.4f} / {np.nanmax(r):.4f} | "
+                     f"{s.n_cells} / {s.n_fibers} / {s.n_links} |")
+        print(lines[-1], flush=True)
+    return lines
+
+
+def bench_scale16(p: Params, methods) -> list[str]:
+    sys.path.insert(0, str(Path(__file__).parent))
+    from bench_mechanics import paper_state, tiled
+
+    lines = ["| minimiser | state | 1x ms per growth step (median) | 16x ms | 16x / 1x |", "|---|---|---|---|---|"]
+    base = paper_state(p, 1)
+    base = mechanics.relax(base, p.replace(**TIGHT))[0]
+    big_r = mechanics.relax(paper_state(p, 16), p.replace(**TIGHT))[0]
+    for label, over in methods:
+        q = p.replace(**over)
+        row = {}
+        for kind, t16 in (("tiled", tiled(base, 4)), ("fresh random", big_r)):
+            for scale, t in ((1, base), (16, t16)):
+                if (scale, "x") in row and scale == 1:
+                    continue
+                nl, cur, ts = None, t, []
+                for _ in range(8):
+                    g = cur.copy()
+                    g.R = np.cbrt(g.R**3 + 7e-4)
+                    t0 = time.perf_counter()
+                    cur, info = mechanics.relax(g, q, nl)
+                    ts.append(time.perf_counter() - t0)
+                    nl = info.neighbour_lists
+                row[(scale, kind)] = statistics.median(ts[2:])
+            lines.append(f"| {label} | {kind} | {1e3 * row[(1, kind)]:.2f} | {1e3 * row[(16, kind)]:.1f} | "
+                         f"{row[(16, kind)] / row[(1, kind)]:.1f} |")
+            print(lines[-1], flush=True)
+    return lines
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--steps", type=int, default=12)
+    ap.add_argument("--refs", type=int, default=6)
+    ap.add_argument("--recon", action="store_true")
+    ap.add_argument("--scale16", action="store_true")
+    ap.add_argument("--no-steps", action="store_true")
+    a = ap.parse_args(argv)
+    p = base_params()
+    warm_jit(p)
+    text = ["# Minimiser benchmark", "",
+            f"Machine: {platform.machine()}, {os.cpu_count()} cores (shared with other jobs), one numba thread.", ""]
+    if not a.no_steps:
+        states = capture(p, a.steps)
+        text += bench_steps(p, states, a.refs) + [""]
+    methods = [("projected_gradient (energy rtol 1e-4)", CONFIGS[1][1]), ("lbfgs, residual 0.01", CONFIGS[4][1])]
+    if a.recon:
+        text += bench_recon(p, methods) + [""]
+    if a.scale16:
+        text += bench_scale16(p, methods[1:]) + [""]
+    OUT.mkdir(exist_ok=True)
+    (OUT / "minimiser.md").write_text("\n".join(text) + "\n")
+    print("\n".join(text))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
