@@ -196,4 +196,5 @@ def test_a_sparse_grid_like_the_smoke_config_gives_a_verdict_or_untestable_for_e
     assert len(out) == len(claims.CLAIMS) and set(out["verdict"]) <= {"holds", "fails", "untestable"}
     v = out.set_index("id")["verdict"]
     assert v["regular_best_at_nu_f_1"] == "untestable" and v["regular_Pf0_unstructured"] == "untestable"
+    assert v["regular_nu_f_matters_at_large_Pf"] == "untestable"  # no P_f <= 0.1 in this grid
     assert v["fig3_I_regeneration"] == "holds"

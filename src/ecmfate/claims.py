@@ -202,8 +202,10 @@ def _nu_f_influence_grows_with_Pf(g: _Grid):
     if len(pfs) < 2 or o["nu_f"].nunique() < 2:
         raise _Untestable("needs two P_f and two nu_f* values")
     spread = o.groupby("P_f")["upsilon"].agg(lambda s: s.max() - s.min())
-    low, high = float(spread[spread.index <= 0.1 + 1e-9].max()) if (spread.index <= 0.1 + 1e-9).any() else float(
-        spread.iloc[0]), float(spread.iloc[-1])
+    small = spread.index <= 0.1 + 1e-9
+    if not small.any() or small.all():
+        raise _Untestable("needs P_f values <= 0.1 and above")
+    low, high = float(spread[small].max()), float(spread.iloc[-1])
     at_top = o[np.isclose(o["P_f"], pfs[-1])].sort_values("nu_f")
     increasing = bool(at_top["upsilon"].iloc[-1] > at_top["upsilon"].iloc[0])
     return bool(high > low and increasing), (f"range of mean Υ over ν_f*: {low:.2f} at P_f ≤ 0.1, {high:.2f} at "
