@@ -3,12 +3,13 @@
 Each test is about one process of the loop and fails when that process is dropped from it
 (docs/reliability.md lists the mutations): cells appear and the homeostasis settles at the
 cell number of the model's regulation (the population cap n_cells_target); cells grow by the
-growth law; links break at nu_d and form at nu_l; after the cut, fibre diamonds and signals
-appear at the wound edges; signals die at nu_D and move along the fibres; W~_k follows the local
-alignment. The checks compare with closed forms (growth law, Markov chain of a link, exponential
-death) or with geometry, never with the kernels that the loop calls.
+growth law, and return and grow after the cut; links break at nu_d and form at nu_l; after the
+cut, fibre diamonds and signals appear at the wound edges; signals die at nu_D and move along
+the fibres; W~_k follows the local alignment. The checks compare with closed forms (growth
+law, link transition probabilities, exponential death) or with geometry, never with the
+kernels that the loop calls.
 
-The paper-size homeostasis (190 cells +- 15 %, about 10 s) is marked ``paper`` and ``slow``: the
+The paper-size homeostasis (190 cells +- 15 %, about 5 s) is marked ``paper`` and ``slow``: the
 default ``pytest`` (``make test``) deselects it (tests/conftest.py); run it with
 ``pytest -m paper tests/test_science.py``.
 """
@@ -156,6 +157,19 @@ def test_after_the_cut_signals_appear_at_the_wound_edges(wound):
         d = _edge_distance(snap.Z, params)
         assert np.mean(d > -1.5) >= 0.95, np.sort(d)[:10]
         assert np.median(d) < 0.4 * half, np.median(d)
+
+
+def test_after_the_cut_cells_return_and_grow(wound):
+    """The cut removes the wound's cells; insemination resumes below the cap (n_cells_target) and
+    the newborn cells grow from R_new, the surviving ones keep their radii' growth law."""
+    params, injured, run = wound
+    n = run.timeseries["n_cells"]
+    assert n[0] == injured.n_cells < params.n_cells_target
+    assert n[-1] > n[0] and np.all(np.diff(n) >= 0) and n[-1] <= params.n_cells_target, n
+    last = run.snapshots[-1]
+    born = last.R[injured.n_cells:]
+    assert len(born) == n[-1] - n[0] and np.all(born > params.R_new) and np.all(born < 0.5 * params.R_max)
+    assert np.all(last.R[: injured.n_cells] >= injured.R)
 
 
 # ====================================================================== signals on a lattice
