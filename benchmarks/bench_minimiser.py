@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import pickle
 import platform
 import statistics
 import sys
@@ -52,7 +51,7 @@ CONFIGS = [  # (label, overrides)
     ("lbfgs, residual 0.01", dict(solver_method="lbfgs", solver_residual_rtol=0.01)),
     ("lbfgs, residual 0.003", dict(solver_method="lbfgs", solver_residual_rtol=0.003)),
 ]
-TIGHT = dict(solver_method="lbfgs", solver_residual_rtol=1e-6, solver_max_iter=20000)
+TIGHT = dict(solver_method="lbfgs", solver_residual_rtol=1e-4, solver_max_iter=3000)
 
 
 def base_params() -> Params:
@@ -68,43 +67,49 @@ def warm_jit(p: Params) -> None:
         protocols.reconstruct(*protocols.injure(h.snapshots[-1], q), q, 0)
 
 
-def capture(p: Params, steps: int) -> dict:
-    """Inputs of relax for `steps` consecutive steps at the end of the homeostasis and at t = 5 of a
-    reconstruction (run with the default minimiser)."""
-    path = OUT / "minimiser_states.pkl"
-    if path.exists():
-        with open(path, "rb") as f:
-            got = pickle.load(f)
-        if len(got["homeostasis"]) >= steps:
-            return got
+def run_protocols(p: Params, steps: int, label: str) -> tuple[list[str], dict]:
+    """Homeostasis (seed 1) and an 80 t_ref reconstruction (nu_f* 2, P_f 0.5) with the minimiser of
+    ``p``: wall times, per-step relax statistics, and the relax inputs of ``steps`` consecutive steps at
+    the end of the homeostasis and from t = 5 t_ref of the reconstruction."""
     inner = mechanics.relax
-    rec = {"k": 0, "lo": 0, "hi": 0, "keep": []}
+    rec = {"k": 0, "lo": 0, "hi": 0, "keep": [], "log": []}
 
     def wrapped(tissue, params, nl=None):
         if rec["lo"] <= rec["k"] < rec["hi"]:
             rec["keep"].append(tissue.copy())
         rec["k"] += 1
-        return inner(tissue, params, nl)
+        t0 = time.perf_counter()
+        out, info = inner(tissue, params, nl)
+        rec["log"].append((time.perf_counter() - t0, info.iterations, info.residual))
+        return out, info
 
     mechanics.relax = wrapped
+    rows, states = [], {}
     try:
         n_h = round(p.t_homeostasis / p.dt)
-        rec.update(k=0, lo=n_h - steps, hi=n_h, keep=[])
+        rec.update(k=0, lo=n_h - steps, hi=n_h, keep=[], log=[])
+        t0 = time.perf_counter()
         hom = protocols.homeostasis(p, 1)
-        states_h = rec["keep"]
-        q = p.replace(nu_f=2.0, P_f=0.5, t_reconstruction=6.0)
+        rows.append(("homeostasis 40 t_ref", time.perf_counter() - t0, rec["log"], hom.snapshots[-1]))
+        states["homeostasis (end)"] = rec["keep"]
+        q = p.replace(nu_f=2.0, P_f=0.5)
         pre, inj = protocols.injure(hom.snapshots[-1], q)
         k5 = round(5.0 / q.dt)
-        rec.update(k=0, lo=k5, hi=k5 + steps, keep=[])
-        protocols.reconstruct(pre, inj, q, 1)
-        states_r = rec["keep"]
+        rec.update(k=0, lo=k5, hi=k5 + steps, keep=[], log=[])
+        t0 = time.perf_counter()
+        r = protocols.reconstruct(pre, inj, q, 1)
+        rows.append(("reconstruction 80 t_ref", time.perf_counter() - t0, rec["log"], r.snapshots[-1]))
+        states["reconstruction (t = 5)"] = rec["keep"]
     finally:
         mechanics.relax = inner
-    got = {"homeostasis": states_h, "reconstruction": states_r}
-    OUT.mkdir(exist_ok=True)
-    with open(path, "wb") as f:
-        pickle.dump(got, f)
-    return got
+    lines = []
+    for name, wall, log, s in rows:
+        a = np.array(log)
+        lines.append(f"| {label} | {name} | {wall:.1f} | {a[:, 0].sum():.1f} | {1e3 * np.median(a[:, 0]):.2f} | "
+                     f"{np.median(a[:, 1]):.0f} | {np.median(a[:, 2]):.4f} / {np.percentile(a[:, 2], 99):.4f} | "
+                     f"{s.n_cells} / {s.n_fibers} / {s.n_links} |")
+        print(lines[-1], flush=True)
+    return lines, states
 
 
 def run_chain(states, p: Params):
@@ -123,9 +128,12 @@ def run_chain(states, p: Params):
 def bench_steps(p: Params, states: dict, refs: int) -> list[str]:
     lines = ["| state | method, stopping test | ms per step (median) | iterations (median) | residual median / max "
              "| energy excess over tight relax (max, %) |", "|---|---|---|---|---|---|"]
-    tight_E = {}
+    tight_E, tight_res = {}, []
     for name, sts in states.items():
-        tight_E[name] = [mechanics.relax(s, p.replace(**TIGHT))[1].energy for s in sts[:refs]]
+        infos = [mechanics.relax(s, p.replace(**TIGHT))[1] for s in sts[:refs]]
+        tight_E[name] = [i.energy for i in infos]
+        tight_res += [i.residual for i in infos]
+    print("tight reference residuals", tight_res, flush=True)
     for name, sts in states.items():
         for label, over in CONFIGS:
             q = p.replace(**over)
@@ -178,8 +186,9 @@ def bench_scale16(p: Params, methods) -> list[str]:
 
     lines = ["| minimiser | state | 1x ms per growth step (median) | 16x ms | 16x / 1x |", "|---|---|---|---|---|"]
     base = paper_state(p, 1)
-    base = mechanics.relax(base, p.replace(**TIGHT))[0]
-    big_r = mechanics.relax(paper_state(p, 16), p.replace(**TIGHT))[0]
+    prep = p.replace(**CONFIGS[4][1], solver_max_iter=5000)
+    base = mechanics.relax(base, prep)[0]
+    big_r = mechanics.relax(paper_state(p, 16), prep)[0]
     for label, over in methods:
         q = p.replace(**over)
         row = {}
@@ -205,23 +214,25 @@ def bench_scale16(p: Params, methods) -> list[str]:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--steps", type=int, default=12)
-    ap.add_argument("--refs", type=int, default=6)
-    ap.add_argument("--recon", action="store_true")
+    ap.add_argument("--refs", type=int, default=4)
     ap.add_argument("--scale16", action="store_true")
-    ap.add_argument("--no-steps", action="store_true")
     a = ap.parse_args(argv)
     p = base_params()
     warm_jit(p)
     text = ["# Minimiser benchmark", "",
-            f"Machine: {platform.machine()}, {os.cpu_count()} cores (shared with other jobs), one numba thread.", ""]
-    if not a.no_steps:
-        states = capture(p, a.steps)
-        text += bench_steps(p, states, a.refs) + [""]
-    methods = [("projected_gradient (energy rtol 1e-4)", CONFIGS[1][1]), ("lbfgs, residual 0.01", CONFIGS[4][1])]
-    if a.recon:
-        text += bench_recon(p, methods) + [""]
+            f"Machine: {platform.machine()}, {os.cpu_count()} cores (shared with other jobs), one numba thread.", "",
+            "| minimiser | run | wall (s) | in relax (s) | ms per step (median) | iterations (median) | "
+            "residual median / 99th percentile | final cells / fibres / links |", "|---|---|---|---|---|---|---|---|"]
+    states = None
+    for label, over in (("projected_gradient (default)", {}), ("lbfgs, residual 0.01", CONFIGS[4][1])):
+        lines, st = run_protocols(p.replace(**over), a.steps, label)
+        text += lines
+        if label.startswith("lbfgs"):
+            states = st
+    text += ["", "Relax inputs replayed (lists and warm start carried from step to step), from the lbfgs run:", ""]
+    text += bench_steps(p, states, a.refs) + [""]
     if a.scale16:
-        text += bench_scale16(p, methods[1:]) + [""]
+        text += bench_scale16(p, [("lbfgs, residual 0.01", CONFIGS[4][1])]) + [""]
     OUT.mkdir(exist_ok=True)
     (OUT / "minimiser.md").write_text("\n".join(text) + "\n")
     print("\n".join(text))

@@ -613,8 +613,16 @@ def test_trial_step_and_directional_match_reference():
     np.testing.assert_allclose(Yt, rY, rtol=0, atol=1e-15)
     np.testing.assert_allclose(tht, rth, rtol=0, atol=1e-15)
     assert np.hypot(*(Yt - Y).T).max() == pytest.approx(0.05) and np.abs(tht - th).max() * 0.6 == pytest.approx(0.05)
-    s = M._directional(X, Y, th, wrap_positions(Xt, L), wrap_positions(Yt, L), tht, gX, gY, gth, L)
-    assert s == pytest.approx(M.directional_reference(X, Y, th, Xt, Yt, tht, gX, gY, gth, L), rel=1e-12)
+    # the trial given in other periodic images: the same displacement (minimal image)
+    img = np.zeros_like(Xt)
+    img[::2, 0] = L
+    imgY = np.zeros_like(Yt)
+    imgY[1::3, 1] = -L
+    s = M._directional(X, Y, th, Xt + img, Yt + imgY, tht, gX, gY, gth, L)
+    direct = float(np.sum(gX * (Xt - X)) + np.sum(gY * (Yt - Y)) + np.sum(gth * (tht - th)))
+    assert s == pytest.approx(direct, rel=1e-12)
+    ref = M.directional_reference(X, Y, th, Xt + img, Yt + imgY, tht, gX, gY, gth, L)
+    assert ref == pytest.approx(direct, rel=1e-12)
     gY[3, 0] = np.nan
     assert not M._trial_step(X, Y, th, gX, gY, gth, 2e-3, 2e-2, 0.05, 0.6, Xt, Yt, tht)
     assert not M.trial_step_reference(X, Y, th, gX, gY, gth, 2e-3, 2e-2, 0.05, 0.6)[3]
@@ -653,15 +661,20 @@ def test_links_residual_and_newton_match_reference(params):
     dq = -0.5 * Mw * (J.T @ lam.ravel())
     np.testing.assert_allclose(Y, Y0 + dq[:2 * t.n_fibers].reshape(-1, 2), atol=1e-13)
     np.testing.assert_allclose(th, th0 + dq[2 * t.n_fibers:], atol=1e-13)
-    # one Newton iteration, and the full projection, against the dense twin
-    for max_newton, atol in ((1, 1e-9), (50, 1e-8)):
-        Y, th = Y0.copy(), th0.copy()
+    # one Newton iteration, and the full projection, against the dense twin; from a far start (0.3)
+    # the full Gauss-Newton step overshoots on some clusters and the step-halving line search acts
+    Y_far = t.Y + rng.normal(0, 0.3, t.Y.shape)
+    th_far = t.theta + rng.normal(0, 0.3, t.n_fibers)
+    for (Ys, ths), max_newton, atol in (((Y0, th0), 1, 1e-9), ((Y0, th0), 50, 1e-8), ((Y_far, th_far), 1, 1e-8),
+                                       ((Y_far, th_far), 3, 1e-7)):
+        Y, th = Ys.copy(), ths.copy()
         nn, _, worst = M._project_links_newton(Y, th, pairs, ell, L, w, 1e-10, max_newton, 5000, starts)
-        rY, rth, rn, rworst = M.project_links_newton_reference(Y0, th0, pairs, ell, L, w, 1e-10, max_newton)
+        rY, rth, rn, rworst = M.project_links_newton_reference(Ys, ths, pairs, ell, L, w, 1e-10, max_newton)
         assert nn == rn
         np.testing.assert_allclose(Y, rY, atol=atol)
         np.testing.assert_allclose(th, rth, atol=atol)
-    assert worst <= 1e-10 and rworst <= 1e-10
+        if max_newton == 50:
+            assert worst <= 1e-10 and rworst <= 1e-10
 
 
 # ------------------------------------------------------------------ the stopping test (KKT residual)
@@ -687,6 +700,16 @@ def test_stationarity_twin_hand_cases(params):
     assert M.stationarity_reference(t, params, gap_tol=-1.0) > 0.5  # without the contact: not stationary
     rho_ref = M.stationarity_reference(t, params)
     assert M.stationarity_residual(t, params) >= rho_ref - 1e-12
+    # a fibre over the contact pushes the two cells apart: a contact cannot pull (lambda >= 0), so
+    # nothing balances the push and both residuals see it
+    t = Tissue(box_length=L, X=np.array([[-0.5, 0.0], [0.5, 0.0]]), R=np.array([0.5, 0.5]), eta=np.zeros(2),
+               Y=np.array([[0.0, 0.55]]), theta=np.array([0.0]), W_cell=np.full(1, 12.0))
+    _, gX, gY, gth = M.energy_and_gradient(t, params)
+    assert gX[0, 0] > 0 > gX[1, 0]  # descent (-g) separates the cells
+    gn = math.sqrt(np.sum(gX**2) + np.sum(gY**2) + params.solver_theta_factor * np.sum(gth**2))
+    assert M.stationarity_reference(t, params) == pytest.approx(1.0, rel=1e-9)
+    assert M.stationarity_residual(t, params) == pytest.approx(1.0, rel=1e-9)
+    assert gn > 0
 
 
 @pytest.mark.parametrize("method", ["projected_gradient", "lbfgs"])

@@ -391,7 +391,8 @@ def _loop_lbfgs(c: _Ctx) -> None:
     only when s.y > 0, initial matrix H0 = gamma M with gamma = s.y / y.M y (first step: the
     warm-started projected-gradient step tau). Trial z' = P(z + alpha d) with alpha = 1, 1/2, ...,
     every displacement capped at solver_max_step, accepted by the same Armijo and feasibility test
-    as the reference method; a failed line search restarts from the scaled gradient once. Stops
+    as the reference method; a line search that fails within 8 halvings restarts once from the
+    scaled gradient (memory cleared). Stops
     when the relative residual <= solver_residual_rtol, when no step lowers W_delta, or after
     solver_max_iter iterations. The memory is kept in ``nl`` as the warm start of the next relax
     (same numbers of agents)."""
@@ -436,7 +437,9 @@ def _loop_lbfgs(c: _Ctx) -> None:
                                              p.solver_cg_max_iter, c.starts)
                 dth *= w_th
             alpha = 1.0
-            while alpha >= p.solver_min_step_factor:
+            # the quasi-Newton step gets 8 halvings, then the scaled gradient takes over (attempt 1)
+            alpha_min = p.solver_min_step_factor if (attempt == 1 or not hist) else 2.0**-8
+            while alpha >= alpha_min:
                 ok, trial = _try(c, dX, dY, dth, alpha, alpha)
                 if ok:
                     accepted = True
