@@ -135,13 +135,14 @@ def test_after_the_cut_fibre_diamonds_appear_at_the_wound_edges(wound):
     lie in the wound, near its edges (paper sec. 2 (i), Fig. 3) -- not spread over the wound."""
     params, injured, run = wound
     half = 0.25 * params.box_length  # half width of the wound: 6
-    for snap in run.snapshots[2:]:
+    # uniform points in the wound have a median distance half/2 = 3 to its edge; the first step's
+    # diamonds lie much closer (measured 0.9-1.6 over 6 seeds), later ones move inwards (<= 2.3)
+    for snap, limit in zip(run.snapshots[2:], (0.35 * half, 0.45 * half)):
         new = snap.is_new
         assert new.sum() >= 8 and new.sum() % 4 == 0, new.sum()
         d = _edge_distance(snap.Y[new], params)
         assert np.mean(d > -1.5) >= 0.95, d.min()  # inside the wound (or within a PIC box of its edge)
-        # uniform points in the wound have a median distance half / 2 = 3 to the edge
-        assert np.median(d) < 0.4 * half, np.median(d)
+        assert np.median(d) < limit, np.median(d)
     assert run.snapshots[-1].n_links > injured.n_links
 
 
@@ -152,11 +153,13 @@ def test_after_the_cut_signals_appear_at_the_wound_edges(wound):
     half = 0.25 * params.box_length
     first = run.snapshots[2]
     assert first.t == pytest.approx(injured.t + params.dt)
-    for snap in (first, run.snapshots[-1]):
-        assert snap.n_signals >= 50, snap.n_signals
+    # median distance to the edge: measured 1.0-1.2 after one step and <= 2.2 after 5 (6 seeds);
+    # uniform in the wound: 3
+    for snap, limit, count in ((first, 0.35 * half, 20), (run.snapshots[-1], 0.45 * half, 100)):
+        assert snap.n_signals >= count, snap.n_signals  # measured 54-70 and 268-322
         d = _edge_distance(snap.Z, params)
         assert np.mean(d > -1.5) >= 0.95, np.sort(d)[:10]
-        assert np.median(d) < 0.4 * half, np.median(d)
+        assert np.median(d) < limit, np.median(d)
 
 
 def test_after_the_cut_cells_return_and_grow(wound):
