@@ -922,7 +922,8 @@ def test_resumed_run_completes_with_readable_results(kill_drill):
 def test_resumed_run_equals_uninterrupted_run(kill_drill):
     ref, work = kill_drill["ref"], kill_drill["work"]
     files = data_files(ref)
-    assert len([f for f in files if f.endswith(".h5")]) >= 3 + 3 + 24 + 4
+    # 3 homeostases, 3 injuries, 24 reconstructions (the videos reuse grid runs since issue 11)
+    assert len([f for f in files if f.endswith(".h5")]) >= 3 + 3 + 24
     assert data_differences(ref, work, files) == []
 
 
