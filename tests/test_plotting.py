@@ -630,6 +630,7 @@ def test_report_captions_render():
         ("table1.rst", ns(config=cfg, params=ns(model={"c1": 4.0}, tissues=T, grid=cfg["grid"]), wildcards=ns())),
         ("video.rst", ns(config=cfg, params=ns(point=F["videos"]["S4"], fps=8, region="wound"),
                          wildcards=ns(video="S4"))),
+        ("fig_diagnostics.rst", ns(config=cfg, params=ns(title="fig3: tissue regular"), wildcards=ns(diagfig="fig3"))),
     ] + [("fig_appendix.rst", ns(config=cfg, params=ns(model={}), wildcards=ns(appfig=a)))
          for a in ("figA1_potential", "figA2_pic", "figA3_psi")]
     rules = "".join((ROOT / "workflow" / "rules" / f).read_text() for f in ("analyse.smk", "figures.smk"))

@@ -247,8 +247,11 @@ def test_check_config_accepts_shipped_configs_and_locates_keys(tmp_path):
 # ========================================================== 4. numerical health
 NUMERICAL = [
     # (name, command, extra arguments, text the message must contain, exit code)
-    ("solver_starved_overlap_tol_0", "reconstruct", ["--set", "solver_max_iter=1", "--set", "overlap_tol=0"],
-     r"reconstruction failed at t = \d+\.\d{4} t_ref \(step \d+\): relax: constraints still violated", 3),
+    # cells at R_max after one step (t_g = dt), one minimiser iteration, no projection sweep
+    ("solver_starved_overlap", "reconstruct",
+     ["--set", "solver_max_iter=1", "--set", "solver_projection_iter=0", "--set", "t_g=0.05"],
+     r"reconstruction failed at t = \d+\.\d{4} t_ref \(step \d+\): relax: constraints still violated .*"
+     r"max relative overlap", 3),
     ("link_tol_0", "reconstruct", ["--set", "link_tol=0"],
      r"reconstruction failed at t = \d+\.\d{4} t_ref \(step 1\): relax: constraints still violated .*link error", 3),
     ("energy_overflow", "reconstruct", ["--set", "W_ff=1e308"],
