@@ -646,6 +646,23 @@ def test_writer_killed_before_the_rename_leaves_a_named_temp_that_the_next_write
     assert [p.name for p in out.parent.iterdir()] == [out.name]
 
 
+def test_process_killed_inside_the_writability_probe_leaves_a_probe_that_the_next_write_sweeps(tmp_path):
+    """kill -9 between creating and removing check_writable's probe (os.close patched): the probe's
+    name (io.temp_path, kind "probe") gives the dead writer; the next write of the target removes it."""
+    out = tmp_path / "out" / "x.csv"
+    out.parent.mkdir()
+    src = str(Path(io.__file__).resolve().parents[1])
+    code = (f"import os, signal, sys\nsys.path.insert(0, {src!r})\nfrom ecmfate import io\n"
+            "os.close = lambda fd: os.kill(os.getpid(), signal.SIGKILL)\nio.check_writable(sys.argv[1])\n")
+    proc = subprocess.Popen([sys.executable, "-c", code, str(out)], stderr=subprocess.PIPE, text=True, env=env())
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == -signal.SIGKILL, err
+    left = [p.name for p in out.parent.iterdir()]
+    assert len(left) == 1 and io.parse_temp_name(left[0]) == (out.name, proc.pid, socket.gethostname(), "probe"), left
+    exec(ATOMIC_WRITERS["csv"], {"OUT": out})
+    assert [p.name for p in out.parent.iterdir()] == [out.name]
+
+
 def test_temp_names_are_recognised_and_nothing_else_is():
     host = socket.gethostname()
     for target, ext in [("x.h5", ""), ("fig.a.b.png", "png"), ("v.mp4", ".mp4"), ("seed~1.csv", "")]:
