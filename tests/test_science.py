@@ -90,7 +90,7 @@ def test_links_break_at_nu_d_and_form_at_nu_l():
     p_l = 1 - exp(-nu_l dt), nu_l = chi_l/(1 - chi_l) nu_d (paper sec. 2 (iii)); no other pair links."""
     broken = kept_n = formed = free_n = 0
     for seed in (2, 3):
-        params = Params(**WIDE, nu_a=0.0, chi_l=0.6, nu_d=8.0, t_homeostasis=0.05, snapshot_every=0.05,
+        params = Params(**WIDE, nu_a=0.0, chi_l=0.8, nu_d=4.0, t_homeostasis=0.05, snapshot_every=0.05,
                         snapshot_times=())
         run = protocols.homeostasis(params, seed=seed)
         start, end = run.snapshots[0], run.snapshots[-1]
@@ -107,10 +107,11 @@ def test_links_break_at_nu_d_and_form_at_nu_l():
         free_n += len(free)
     p_d = -math.expm1(-params.nu_d * params.dt)
     p_l = -math.expm1(-params.nu_l * params.dt)
-    assert params.nu_l == pytest.approx(1.5 * params.nu_d)
+    assert params.nu_l == pytest.approx(4.0 * params.nu_d)  # p_l = 0.55, p_d = 0.18: a swap of the rates shows
     assert kept_n >= 200 and free_n >= 100, (kept_n, free_n)
     assert _binomial_ok(broken, kept_n, p_d), (broken, kept_n, p_d)
     assert _binomial_ok(formed, free_n, p_l), (formed, free_n, p_l)
+    print(f"links: {broken}/{kept_n} broken (p_d {p_d:.3f}), {formed}/{free_n} formed (p_l {p_l:.3f})")
 
 
 # ====================================================================== the wound
