@@ -1,20 +1,19 @@
-"""Benchmark of the minimisers of ``mechanics.relax`` (issue 12) on the relaxations of real time steps.
+"""Benchmark of the minimisers of ``mechanics.relax`` (issue 12) at paper size, one core.
 
-    python benchmarks/bench_minimiser.py [--steps 12] [--refs 6] [--recon] [--scale16]
+    python benchmarks/bench_minimiser.py [--steps 12] [--refs 3] [--protocols] [--scale16]
 
-1. Runs a paper-size homeostasis (regular tissue, seed 1) and the first 6 t_ref of a
-   reconstruction (nu_f* 2, P_f 0.5, as ``bench_protocols.py``) and records the input of
-   ``relax`` for ``--steps`` consecutive time steps at the end of the homeostasis and at t = 5 t_ref
-   of the reconstruction (cached in benchmarks/out/minimiser_states.pkl).
-2. For each method x tolerance, relaxes those inputs in sequence with the neighbour lists (and
-   warm start) carried from step to step, as the protocols do, and reports the median wall time
-   per step, the median and largest relative KKT residual (``RelaxInfo.residual``, the minimiser's
-   own upper bound of :func:`ecmfate.mechanics.stationarity_reference`) and the largest relative
-   excess of the exact energy over a very tight relax (L-BFGS to residual 1e-6) from the same
-   input, over the first ``--refs`` steps.
-3. ``--recon``: wall time of one full 80 t_ref reconstruction per method (the protocol benchmark's).
-4. ``--scale16``: one growth step (R^3 += 7e-4) on the 1x and 16x states of bench_mechanics
-   (fresh random and tiled), ms per step at the same tolerance, and the ratio.
+1. States: a paper-size homeostasis (regular tissue, seed 1) and the first 6 t_ref of a
+   reconstruction (nu_f* 2, P_f 0.5, as ``bench_protocols.py``), default minimiser; the relax inputs
+   at the end of the homeostasis and at t = 5 t_ref (cached in benchmarks/out/minimiser_states.pkl).
+2. Each state is relaxed to a stationary point (L-BFGS to residual 1e-3, not timed); then, for each
+   method x tolerance, 10 growth steps (R^3 += 7e-4, one time step of cell growth) along the method's
+   own path, lists and warm start carried as in the protocols: median ms per step (first step left
+   out), median iterations, median / largest relative KKT residual (``RelaxInfo.residual``), and the
+   largest relative excess of the exact energy over a very tight relax (L-BFGS to residual 1e-4)
+   from the same input, over the first ``--refs`` steps.
+3. ``--protocols``: both minimisers through a whole homeostasis and an 80 t_ref reconstruction.
+4. ``--scale16``: growth steps on the 1x and 16x states of bench_mechanics (tiled and fresh random)
+   with L-BFGS at residual 0.01, and the cost ratio.
 
 Wall clock on one core (numba kernels are serial); the machine may be shared: medians.
 Writes benchmarks/out/minimiser.md.
@@ -24,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import pickle
 import platform
 import statistics
 import sys
@@ -40,10 +40,8 @@ from ecmfate.params import Params  # noqa: E402
 OUT = Path(__file__).parent / "out"
 
 CONFIGS = [  # (label, overrides)
-    ("projected_gradient, energy rtol 1e-4 (before issue 12)",
-     dict(solver_method="projected_gradient", solver_energy_rtol=1e-4, solver_residual_rtol=0.0)),
-    ("projected_gradient, energy rtol 1e-4 or residual 0.01",
-     dict(solver_method="projected_gradient", solver_energy_rtol=1e-4, solver_residual_rtol=0.01)),
+    ("projected_gradient, energy rtol 1e-4 (default)",
+     dict(solver_method="projected_gradient", solver_energy_rtol=1e-4)),
     ("projected_gradient, residual 0.01",
      dict(solver_method="projected_gradient", solver_energy_rtol=0.0, solver_energy_atol=0.0,
           solver_residual_rtol=0.01, solver_max_iter=2000)),
@@ -98,7 +96,8 @@ def run_protocols(p: Params, steps: int, label: str) -> tuple[list[str], dict]:
         rec.update(k=0, lo=k5, hi=k5 + steps, keep=[], log=[])
         t0 = time.perf_counter()
         r = protocols.reconstruct(pre, inj, q, 1)
-        rows.append(("reconstruction 80 t_ref", time.perf_counter() - t0, rec["log"], r.snapshots[-1]))
+        rows.append((f"reconstruction {q.t_reconstruction:g} t_ref", time.perf_counter() - t0, rec["log"],
+                     r.snapshots[-1]))
         states["reconstruction (t = 5)"] = rec["keep"]
     finally:
         mechanics.relax = inner
@@ -112,71 +111,59 @@ def run_protocols(p: Params, steps: int, label: str) -> tuple[list[str], dict]:
     return lines, states
 
 
-def run_chain(states, p: Params):
-    nl = None
-    times, res, outs = [], [], []
-    for s in states:
-        t0 = time.perf_counter()
-        out, info = mechanics.relax(s, p, nl)
-        times.append(time.perf_counter() - t0)
-        nl = info.neighbour_lists
-        res.append(info.residual)
-        outs.append((info.energy, info.iterations))
-    return times, res, outs
+def capture(p: Params, steps: int) -> dict:
+    """States at the end of the homeostasis and at t = 5 t_ref of a reconstruction (default minimiser,
+    seed 1, nu_f* 2, P_f 0.5): the relax inputs of ``steps`` consecutive steps there (cached in
+    benchmarks/out/minimiser_states.pkl)."""
+    path = OUT / "minimiser_states.pkl"
+    if path.exists():
+        with open(path, "rb") as f:
+            got = pickle.load(f)
+        if len(got["homeostasis"]) >= steps:
+            return got
+    q = p.replace(t_reconstruction=6.0)
+    got = run_protocols(q, steps, "default")[1]
+    got = {"homeostasis": got["homeostasis (end)"], "reconstruction": got["reconstruction (t = 5)"]}
+    OUT.mkdir(exist_ok=True)
+    with open(path, "wb") as f:
+        pickle.dump(got, f)
+    return got
 
 
-def bench_steps(p: Params, states: dict, refs: int) -> list[str]:
+def bench_steps(p: Params, states: dict, refs: int, steps: int = 10) -> list[str]:
+    """From each captured state, first relaxed to a stationary point (L-BFGS, residual 1e-3, not
+    timed), ``steps`` growth steps R^3 += 7e-4 (one time step of cell growth) with each method, lists
+    and warm start carried; the first ``refs`` step inputs also relaxed very tightly (the reference
+    energy)."""
     lines = ["| state | method, stopping test | ms per step (median) | iterations (median) | residual median / max "
-             "| energy excess over tight relax (max, %) |", "|---|---|---|---|---|---|"]
-    tight_E, tight_res = {}, []
+             "| energy above the tight relax (max, %) |", "|---|---|---|---|---|---|"]
+    prep = p.replace(solver_method="lbfgs", solver_residual_rtol=1e-3, solver_max_iter=5000)
     for name, sts in states.items():
-        infos = [mechanics.relax(s, p.replace(**TIGHT))[1] for s in sts[:refs]]
-        tight_E[name] = [i.energy for i in infos]
-        tight_res += [i.residual for i in infos]
-    print("tight reference residuals", tight_res, flush=True)
-    for name, sts in states.items():
+        s0, info0 = mechanics.relax(sts[-1], prep)
+        print(f"{name}: prepared, residual {info0.residual:.2g}, {info0.iterations} iterations", flush=True)
         for label, over in CONFIGS:
             q = p.replace(**over)
-            run_chain(sts[:2], q)  # warm-up
-            times, res, outs = run_chain(sts, q)
-            exc = max((outs[i][0] - tight_E[name][i]) / abs(tight_E[name][i]) for i in range(min(refs, len(sts))))
-            lines.append(f"| {name} | {label} | {1e3 * statistics.median(times):.2f} | "
-                         f"{statistics.median(o[1] for o in outs):.0f} | "
-                         f"{statistics.median(res):.4f} / {max(res):.4f} | "
-                         f"{100 * exc:+.3f} |")
+            nl, times, res, its, exc, tight_res = None, [], [], [], [], []
+            cur = mechanics.relax(s0, q)[0]
+            for k in range(steps):  # growth steps along the method's own path
+                g = cur.copy()
+                g.R = np.cbrt(g.R**3 + 7e-4)
+                t0 = time.perf_counter()
+                cur, info = mechanics.relax(g, q, nl)
+                times.append(time.perf_counter() - t0)
+                nl = info.neighbour_lists
+                res.append(info.residual)
+                its.append(info.iterations)
+                if k < refs:  # the same input relaxed very tightly
+                    ti = mechanics.relax(g, p.replace(**TIGHT))[1]
+                    Et = ti.energy
+                    tight_res.append(ti.residual)
+                    exc.append((info.energy - Et) / abs(Et))
+            lines.append(f"| {name} | {label} | {1e3 * statistics.median(times[1:]):.2f} | "
+                         f"{statistics.median(its[1:]):.0f} | "
+                         f"{statistics.median(res):.4f} / {max(res):.4f} | {100 * max(exc):+.3f} |")
+            print(f"   (tight references reached residuals {max(tight_res):.2g} or less)", flush=True)
             print(lines[-1], flush=True)
-    return lines
-
-
-def bench_recon(p: Params, methods) -> list[str]:
-    hom = protocols.homeostasis(p, 1)
-    lines = ["| minimiser | reconstruction 80 t_ref wall (s) | in relax (s) | relax residual median / max | "
-             "final cells / fibres / links |", "|---|---|---|---|---|"]
-    for label, over in methods:
-        q = p.replace(nu_f=2.0, P_f=0.5, **over)
-        pre, inj = protocols.injure(hom.snapshots[-1], q)
-        inner = mechanics.relax
-        acc = [0.0]
-
-        def wrapped(*a, inner=inner, acc=acc, **k):
-            t0 = time.perf_counter()
-            try:
-                return inner(*a, **k)
-            finally:
-                acc[0] += time.perf_counter() - t0
-
-        mechanics.relax = wrapped
-        try:
-            t0 = time.perf_counter()
-            rec = protocols.reconstruct(pre, inj, q, 1)
-            wall = time.perf_counter() - t0
-        finally:
-            mechanics.relax = inner
-        r = rec.timeseries["relax_residual"][1:]
-        s = rec.snapshots[-1]
-        lines.append(f"| {label} | {wall:.1f} | {acc[0]:.1f} | {np.nanmedian(r):.4f} / {np.nanmax(r):.4f} | "
-                     f"{s.n_cells} / {s.n_fibers} / {s.n_links} |")
-        print(lines[-1], flush=True)
     return lines
 
 
@@ -186,7 +173,7 @@ def bench_scale16(p: Params, methods) -> list[str]:
 
     lines = ["| minimiser | state | 1x ms per growth step (median) | 16x ms | 16x / 1x |", "|---|---|---|---|---|"]
     base = paper_state(p, 1)
-    prep = p.replace(**CONFIGS[4][1], solver_max_iter=5000)
+    prep = p.replace(**CONFIGS[3][1], solver_max_iter=5000)
     base = mechanics.relax(base, prep)[0]
     big_r = mechanics.relax(paper_state(p, 16), prep)[0]
     for label, over in methods:
@@ -214,25 +201,24 @@ def bench_scale16(p: Params, methods) -> list[str]:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--steps", type=int, default=12)
-    ap.add_argument("--refs", type=int, default=4)
+    ap.add_argument("--refs", type=int, default=3)
+    ap.add_argument("--protocols", action="store_true", help="also run both minimisers through the protocols")
     ap.add_argument("--scale16", action="store_true")
     a = ap.parse_args(argv)
     p = base_params()
     warm_jit(p)
     text = ["# Minimiser benchmark", "",
-            f"Machine: {platform.machine()}, {os.cpu_count()} cores (shared with other jobs), one numba thread.", "",
-            "| minimiser | run | wall (s) | in relax (s) | ms per step (median) | iterations (median) | "
-            "residual median / 99th percentile | final cells / fibres / links |", "|---|---|---|---|---|---|---|---|"]
-    states = None
-    for label, over in (("projected_gradient (default)", {}), ("lbfgs, residual 0.01", CONFIGS[4][1])):
-        lines, st = run_protocols(p.replace(**over), a.steps, label)
-        text += lines
-        if label.startswith("lbfgs"):
-            states = st
-    text += ["", "Relax inputs replayed (lists and warm start carried from step to step), from the lbfgs run:", ""]
+            f"Machine: {platform.machine()}, {os.cpu_count()} cores (shared with other jobs), one numba thread.", ""]
+    states = capture(p, a.steps)
     text += bench_steps(p, states, a.refs) + [""]
+    if a.protocols:
+        text += ["| minimiser | run | wall (s) | in relax (s) | ms per step (median) | iterations (median) | "
+                 "residual median / 99th percentile | final cells / fibres / links |",
+                 "|---|---|---|---|---|---|---|---|"]
+        for label, over in (("projected_gradient (default)", {}), ("lbfgs, residual 0.01", CONFIGS[3][1])):
+            text += run_protocols(p.replace(**over), a.steps, label)[0]
     if a.scale16:
-        text += bench_scale16(p, [("lbfgs, residual 0.01", CONFIGS[4][1])]) + [""]
+        text += bench_scale16(p, [("lbfgs, residual 0.01", CONFIGS[3][1])]) + [""]
     OUT.mkdir(exist_ok=True)
     (OUT / "minimiser.md").write_text("\n".join(text) + "\n")
     print("\n".join(text))

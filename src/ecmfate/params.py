@@ -125,7 +125,8 @@ class Params:
     solver_residual_rtol: float = _d(0.01, "stop when the relative KKT residual |reduced grad W_delta|_M / "
                                      "|grad W_delta|_M is below this (ecmfate.mechanics.stationarity)",
                                      "issue 12 target: stationarity to 1 % of the gradient norm; the "
-                                     "projected-gradient method also keeps its energy-stall test")
+                                     "projected-gradient method uses it only with solver_energy_rtol = 0 "
+                                     "(otherwise it keeps its energy-stall test, results unchanged)")
     solver_lbfgs_memory: int = _d(8, "number of (step, gradient change) pairs kept by the 'lbfgs' minimiser",
                                   "pure numerics: usual L-BFGS range 5-20")
     overlap_tol: float = _d(1e-3, "allowed relative cell overlap (R_i+R_j-|X_i-X_j|)/(R_i+R_j)",

@@ -350,8 +350,8 @@ def _loop_projected_gradient(c: _Ctx) -> None:
     while c.iterations < p.solver_max_iter:
         c.iterations += 1
         rho, _, gTY, gTth = _stationary(c)
-        if rho <= p.solver_residual_rtol:
-            c.converged = True
+        if p.solver_energy_rtol == 0.0 and rho <= p.solver_residual_rtol:
+            c.converged = True  # the stationarity stop, when the historic energy-stall test is off
             break
         accepted = False
         first = True
