@@ -30,7 +30,10 @@ class RelaxInfo:
     solver_max_iter iterations. The constraint tolerances hold in every returned state
     (otherwise :class:`RelaxError` is raised). ``projection_work`` counts Gauss-Seidel sweeps
     plus Newton/CG iterations of the projections, ``cg_iterations`` the CG iterations of the
-    tangent-space projections of the gradient."""
+    tangent-space projections of the gradient. ``residual`` is the relative KKT residual of the
+    returned state (:mod:`.stationarity`; the time series' ``relax_residual``); with
+    ``solver_method = "lbfgs"`` (or solver_energy_rtol = 0) ``converged`` also means residual <=
+    solver_residual_rtol."""
 
     iterations: int
     energy_start: float
@@ -177,6 +180,11 @@ def relax(tissue: Tissue, params: Params, nl: NeighbourLists | None = None) -> t
     z = P(z - tau M grad W_delta) is a KKT point of min W_delta under the constraints:
     grad W_delta + J_Psi^T mu + sum lambda_ij grad Phi_ij = 0 with lambda_ij >= 0 on touching
     cells only.
+
+    This is ``solver_method = "projected_gradient"`` (the default and reference). With
+    ``solver_method = "lbfgs"`` the direction is the L-BFGS one on the KKT-reduced gradient (see
+    :func:`_loop_lbfgs`), the stop is the relative KKT residual <= solver_residual_rtol, and the last
+    iterate is returned. Both record that residual in ``info.residual``.
 
     The cell-fibre strengths ``tissue.W_cell`` stay frozen; if any is NaN all are computed by
     :func:`cell_fiber_strength` first (and returned in the new tissue). ``nl`` (optional) is
