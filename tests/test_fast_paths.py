@@ -5,9 +5,14 @@ edge-rate kernel of nu_f / nu_R, and link membership by sorted search."""
 import numpy as np
 import pytest
 
-from ecmfate.events import _is_member
 from ecmfate.fields import Fields, edge_rate, edge_rate_reference, grid_gradient, pic_deposit
-from ecmfate.neighbours import cross_pairs_within, cross_pairs_within_brute, pairs_within, pairs_within_brute
+from ecmfate.neighbours import (
+    cross_pairs_within,
+    cross_pairs_within_brute,
+    pairs_in,
+    pairs_within,
+    pairs_within_brute,
+)
 from ecmfate.params import Params
 from ecmfate.state import wrap_positions, wrap_positions_reference
 
@@ -81,9 +86,14 @@ def test_edge_rate_matches_interpolate_then_formula():
     assert edge_rate(f, np.zeros((0, 2)), 1.0, p).shape == (0,)
 
 
-def test_is_member_matches_isin():
+def test_pairs_in_matches_isin_of_keys():
     rng = np.random.default_rng(11)
-    for n_table, n_keys in [(0, 5), (5, 0), (1, 50), (300, 2000), (3000, 40)]:
-        table = rng.integers(0, 600, n_table)
-        keys = rng.integers(0, 600, n_keys)
-        assert np.array_equal(_is_member(keys, table), np.isin(keys, table))
+    n = 40
+    for n_table, n_pairs in [(0, 5), (5, 0), (1, 50), (300, 2000), (3000, 40)]:
+        table = rng.integers(0, n, (n_table, 2))
+        pairs = rng.integers(0, n, (n_pairs, 2))
+        pairs[: n_pairs // 3] = table[rng.integers(0, max(n_table, 1), n_pairs // 3)] if n_table else 0
+        ref = np.isin(pairs[:, 0] * n + pairs[:, 1], table[:, 0] * n + table[:, 1])
+        assert np.array_equal(pairs_in(pairs, table, n), ref)
+    # (k, m) and (m, k) are different rows
+    assert not pairs_in(np.array([[2, 1]]), np.array([[1, 2]]), n)[0]

@@ -23,7 +23,7 @@ import math
 import numpy as np
 
 from .fields import Fields, nu_a, nu_f, nu_R
-from .neighbours import cross_pairs_within, crossing_pairs, pairs_within, segment_intersections
+from .neighbours import cross_pairs_within, crossing_pairs, pairs_in, pairs_within, segment_intersections
 from .params import Params
 from .state import Tissue, minimal_image, wrap_angles, wrap_positions
 
@@ -71,19 +71,6 @@ def poisson_accept(rate, params: Params, rng: np.random.Generator, k: int = 1) -
 
 
 # ------------------------------------------------------------------ links
-def _pair_keys(pairs: np.ndarray, n: int) -> np.ndarray:
-    return pairs[:, 0].astype(np.int64) * max(n, 1) + pairs[:, 1].astype(np.int64)
-
-
-def _is_member(keys: np.ndarray, table: np.ndarray) -> np.ndarray:
-    """``np.isin(keys, table)`` by binary search in the sorted table (table small, keys many)."""
-    table = np.sort(table)
-    if len(table) == 0:
-        return np.zeros(len(keys), bool)
-    idx = np.minimum(np.searchsorted(table, keys), len(table) - 1)
-    return table[idx] == keys
-
-
 def update_links(tissue: Tissue, params: Params, rng: np.random.Generator):
     """Unlink and link fibre pairs (paper sec. 2 (iii); model-notes sec. 6).
 
@@ -98,7 +85,7 @@ def update_links(tissue: Tissue, params: Params, rng: np.random.Generator):
     n_f = tissue.n_fibers
     p_d = float(event_probability(params.nu_d, params.dt))
     p_l = float(event_probability(params.nu_l, params.dt))
-    old_keys = _pair_keys(tissue.pairs, n_f)
+    old_pairs = tissue.pairs.copy()
     broken = rng.random(tissue.n_links) < p_d
     n_broken = int(broken.sum())
     tissue.remove_links(broken)
@@ -106,8 +93,8 @@ def update_links(tissue: Tissue, params: Params, rng: np.random.Generator):
         return tissue, n_broken, 0
     cand, s, t = crossing_pairs(wrap_positions(tissue.Y, tissue.box_length), tissue.theta, params.L_f,
                                 tissue.box_length)
-    linked_keys = _pair_keys(tissue.pairs, n_f) if params.relink_same_step else old_keys
-    free = ~_is_member(_pair_keys(cand, n_f), linked_keys)
+    linked = tissue.pairs if params.relink_same_step else old_pairs
+    free = ~pairs_in(cand, linked, n_f)
     cand, s, t = cand[free], s[free], t[free]
     formed = rng.random(len(cand)) < p_l
     if formed.any():

@@ -14,6 +14,7 @@ from numba import njit
 __all__ = [
     "pairs_within", "pairs_within_brute", "cross_pairs_within", "cross_pairs_within_brute",
     "segment_intersections", "segment_intersections_brute", "crossing_pairs", "crossing_pairs_brute",
+    "pairs_in",
 ]
 
 
@@ -294,3 +295,17 @@ def crossing_pairs_brute(Y, theta, L_f, L):
     cand = pairs_within_brute(Y, L, L_f)
     hit, s, t = segment_intersections_brute(np.asarray(Y, float), np.asarray(theta, float), L_f, L, cand)
     return cand[hit], s[hit], t[hit]
+
+
+def pairs_in(pairs: np.ndarray, table: np.ndarray, n: int) -> np.ndarray:
+    """Mask of the rows (k, m) of ``pairs`` that are rows of ``table`` (both (., 2) int, entries < n):
+    ``np.isin`` of the keys k n + m, by binary search in the sorted table keys."""
+    pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
+    table = np.asarray(table, np.int64).reshape(-1, 2)
+    if len(table) == 0 or len(pairs) == 0:
+        return np.zeros(len(pairs), bool)
+    n = max(int(n), 1)
+    keys = pairs[:, 0] * n + pairs[:, 1]
+    tk = np.sort(table[:, 0] * n + table[:, 1])
+    idx = np.minimum(np.searchsorted(tk, keys), len(tk) - 1)
+    return tk[idx] == keys

@@ -56,7 +56,7 @@ import numpy as np
 import pandas as pd
 from numba import njit
 
-from .neighbours import crossing_pairs, pairs_within
+from .neighbours import crossing_pairs, pairs_in, pairs_within
 from .params import Params
 from .state import Tissue, wrap_positions
 
@@ -344,7 +344,7 @@ def _crossing_points(Y, theta, pairs, n_links, params: Params, L: float) -> np.n
     # crossings of *unlinked* pairs: a linked pair counts once, at its link point, even when
     # the alignment torque has turned it (nearly) parallel so that the segments no longer cross
     if n_links and len(cr):
-        linked = np.isin(cr[:, 0] * m + cr[:, 1], pairs[:, 0] * m + pairs[:, 1])
+        linked = pairs_in(cr, pairs, m)
         cr, s = cr[~linked], s[~linked]
     k = cr[:, 0]
     return wrap_positions(Y[k] + s[:, None] * np.stack([np.cos(theta[k]), np.sin(theta[k])], 1), L)
