@@ -225,7 +225,10 @@ class Params:
                                          "would settle near N_a, smoothing over a few box sizes averages the "
                                          "density over a lobule; off by default (today's model)", symbol="l_s")
     t_reconstruction: float = _p(80.0, "duration of the reconstruction phase after the injury (t_ref)")
-    record_every: int = _d(1, "write one time-series row every this many steps", "output size only")
+    record_every: int = _d(5, "write one time-series row every this many steps",
+                           "output only: every 0.25 t_ref at dt 0.05 resolves every process of the study "
+                           "(t_g = 1 t_ref, 1/nu_D* >= 1) while a recorded step's band diagnostics (a crossing "
+                           "search, ~1 ms at paper size) stay ~2 % of the run instead of ~15 %")
     snapshot_every: float = _d(10.0, "regular snapshot interval (t_ref)", "output size only")
     snapshot_times: tuple = _d((0.2, 10.0, 20.0, 80.0), "extra snapshot times after the start of a phase",
                                "the figure columns (model-notes sec. 12)")
