@@ -5,6 +5,7 @@ edge-rate kernel of nu_f / nu_R, and link membership by sorted search."""
 import numpy as np
 import pytest
 
+from ecmfate.events import poisson_accept, poisson_points, sample_points
 from ecmfate.fields import Fields, edge_rate, edge_rate_reference, grid_gradient, pic_deposit
 from ecmfate.neighbours import (
     cross_pairs_within,
@@ -97,3 +98,40 @@ def test_pairs_in_matches_isin_of_keys():
         assert np.array_equal(pairs_in(pairs, table, n), ref)
     # (k, m) and (m, k) are different rows
     assert not pairs_in(np.array([[2, 1]]), np.array([[1, 2]]), n)[0]
+
+
+def test_thinned_poisson_points_have_the_plain_law():
+    """poisson_points (thinning by the bound nu*) against the plain rule (k N_Omega uniform points,
+    each kept with 1 - exp(-nu(X) S/k dt)): the same mean count overall and in a sub-region, with a
+    rate that varies across the domain, within 4 sigma over many draws; and the bound is enforced."""
+    p = Params()
+    L, nu_star, k = p.box_length, 20.0, 3
+
+    def rate(X):
+        return nu_star * (0.5 + 0.5 * np.sin(2 * np.pi * X[:, 0] / L)) ** 2
+
+    # the exact expectation: K times the mean of p(X) over Omega (fine midpoint grid)
+    g = (np.arange(400) + 0.5) / 400 * L - L / 2
+    G = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+    pg = -np.expm1(-rate(G) * p.sample_area / k * p.dt)
+    K = k * p.N_omega
+    mean_all, mean_left = K * pg.mean(), K * (pg * (G[:, 0] < 0)).mean()
+    var_all = K * (pg * (1 - pg)).mean()
+    draws = 300
+    for method in ("thinned", "plain"):
+        rng = np.random.default_rng(17)
+        tot = left = 0
+        for _ in range(draws):
+            if method == "thinned":
+                X = poisson_points(rate, nu_star, p, rng, k)
+            else:
+                S = sample_points(p, rng, k)
+                X = S[poisson_accept(rate(S), p, rng, k)]
+            tot += len(X)
+            left += int((X[:, 0] < 0).sum())
+            assert np.all((X >= -L / 2) & (X < L / 2))
+        sd = np.sqrt(draws * var_all)
+        assert abs(tot - draws * mean_all) < 4 * sd, (method, tot, draws * mean_all)
+        assert abs(left - draws * mean_left) < 4 * sd, (method, left, draws * mean_left)
+    with pytest.raises(ValueError, match="exceeds its bound"):
+        poisson_points(lambda X: np.full(len(X), 2 * nu_star), nu_star, p, np.random.default_rng(0), k)

@@ -12,8 +12,8 @@ Per step, the protocol calls (model-notes sec. 5): fields -> :func:`inseminate_c
 
 Poisson discretisation (paper, "Fiber insemination"; model-notes sec. 8.1): draw N_Omega
 uniform points X in Omega and create an agent at X with probability 1 - exp(-nu(X) S dt),
-S = |Omega| / N_Omega. Per-agent processes (unlinking, linking, signal death) happen with
-probability 1 - exp(-nu dt).
+S = |Omega| / N_Omega (drawn by exact thinning, :func:`poisson_points`). Per-agent processes
+(unlinking, linking, signal death) happen with probability 1 - exp(-nu dt).
 """
 
 from __future__ import annotations
@@ -28,7 +28,8 @@ from .params import Params
 from .state import Tissue, minimal_image, wrap_angles, wrap_positions
 
 __all__ = [
-    "event_probability", "growth_increment", "refinement", "sample_points", "poisson_accept", "update_links",
+    "event_probability", "growth_increment", "refinement", "sample_points", "poisson_accept", "poisson_points",
+    "update_links",
     "grow_cells",
     "inseminate_cells", "diamond", "diamonds", "inseminate_fibers", "inseminate_signals",
     "kill_signals", "injure", "in_injury_band",
@@ -68,6 +69,29 @@ def poisson_accept(rate, params: Params, rng: np.random.Generator, k: int = 1) -
     Draws exactly len(rate) uniforms."""
     rate = np.asarray(rate, float).reshape(-1)
     return rng.random(len(rate)) < event_probability(rate * (params.sample_area / k), params.dt)
+
+
+def poisson_points(rate, nu_star: float, params: Params, rng: np.random.Generator, k: int = 1) -> np.ndarray:
+    """The accepted points of the Poisson discretisation above (k N_Omega uniform points, each
+    kept with probability p(X) = 1 - exp(-nu(X) (S/k) dt)), drawn by thinning: since
+    nu(X) <= nu_star, p(X) <= p* = 1 - exp(-nu_star (S/k) dt), so draw the number of candidates
+    M ~ Binomial(k N_Omega, p*), M uniform points, and keep each with probability p(X)/p*. The
+    kept points have exactly the law of :func:`sample_points` + :func:`poisson_accept` (each of
+    the k N_Omega points independently with p(X), in uniform random order), and ``rate`` (a
+    callable X -> nu(X)) is evaluated at p* k N_Omega points only (~10 % of them).
+
+    Random stream: one binomial, M x 2 positions, M uniforms. Returns (n, 2) points."""
+    L = params.box_length
+    p_bar = float(event_probability(nu_star * params.sample_area / k, params.dt))
+    n = int(rng.binomial(k * params.N_omega, p_bar)) if p_bar > 0 else 0
+    X = wrap_positions(rng.uniform(-0.5 * L, 0.5 * L, size=(n, 2)), L)
+    u = rng.random(n)
+    if n == 0:
+        return X
+    p = event_probability(np.asarray(rate(X), float).reshape(-1) * (params.sample_area / k), params.dt)
+    if np.any(p > p_bar * (1.0 + 1e-12)):
+        raise ValueError(f"a rate exceeds its bound nu* = {nu_star:g} (thinning needs nu(X) <= nu*)")
+    return X[u * p_bar < p]
 
 
 # ------------------------------------------------------------------ links
@@ -132,12 +156,10 @@ def inseminate_cells(tissue: Tissue, fields: Fields, params: Params, rng: np.ran
 
     With ``params.reject_inside_cells`` a point with |X - X_j| < R_j + R_new for an existing
     cell j is rejected (model-notes sec. 8.2), and of two new cells closer than 2 R_new the
-    one with the larger sample index is rejected. Random stream: N_Omega x 2 positions,
-    N_Omega acceptance uniforms, then one eta per new cell. Returns (tissue, n_new)."""
+    one with the larger sample index is rejected. Random stream: that of :func:`poisson_points`,
+    then one eta per new cell. Returns (tissue, n_new)."""
     k = refinement(params.nu_a, params)
-    X = sample_points(params, rng, k)
-    acc = poisson_accept(nu_a(fields, X, params), params, rng, k)
-    X = X[acc]
+    X = poisson_points(lambda P: nu_a(fields, P, params), params.nu_a, params, rng, k)
     L = tissue.box_length
     if params.reject_inside_cells and len(X):
         ok = np.ones(len(X), bool)
@@ -217,13 +239,11 @@ def inseminate_fibers(tissue: Tissue, fields: Fields, params: Params, rng: np.ra
     Each accepted point gets a diamond of major-axis angle phi ~ U[0, 2 pi); new fibres
     have is_new = True. Each crossing between a new fibre and any other fibre (old, or new
     from another diamond; not the diamond's own internal pairs) is linked independently with
-    probability P_f at creation, ell at the intersection. Random stream: N_Omega x 2
-    positions, N_Omega acceptance uniforms, one phi per diamond, one uniform per crossing.
+    probability P_f at creation, ell at the intersection. Random stream: that of
+    :func:`poisson_points`, one phi per diamond, one uniform per crossing.
     Returns (tissue, n_diamonds, n_external_links)."""
     k = refinement(params.nu_f, params)
-    X = sample_points(params, rng, k)
-    acc = poisson_accept(nu_f(fields, X, params), params, rng, k)
-    X = X[acc]
+    X = poisson_points(lambda P: nu_f(fields, P, params), params.nu_f, params, rng, k)
     phi = rng.uniform(0.0, 2.0 * math.pi, size=len(X))
     if len(X) == 0:
         return tissue, 0, 0
@@ -253,13 +273,12 @@ def inseminate_fibers(tissue: Tissue, fields: Fields, params: Params, rng: np.ra
 def inseminate_signals(tissue: Tissue, fields: Fields, params: Params, rng: np.random.Generator):
     """One signal particle at each accepted point of the nu_R(X) Poisson process.
 
-    Random stream: N_Omega x 2 positions, N_Omega acceptance uniforms. Returns (tissue, n_new)."""
+    Random stream: that of :func:`poisson_points`. Returns (tissue, n_new)."""
     k = refinement(params.nu_R, params)
-    X = sample_points(params, rng, k)
-    acc = poisson_accept(nu_R(fields, X, params), params, rng, k)
-    if acc.any():
-        tissue.add_signals(X[acc])
-    return tissue, int(acc.sum())
+    X = poisson_points(lambda P: nu_R(fields, P, params), params.nu_R, params, rng, k)
+    if len(X):
+        tissue.add_signals(X)
+    return tissue, len(X)
 
 
 def kill_signals(tissue: Tissue, params: Params, rng: np.random.Generator):
