@@ -13,7 +13,9 @@ except PackageNotFoundError:  # running from a source tree without installation
 
 #: Bumped by hand whenever a change alters simulation results; the workflow passes it to
 #: the simulation rules as a ``params:`` value so that such a change reruns them.
-MODEL_VERSION = "1"
+#: 2: insemination by exact thinning, half-shell pair order, idempotent wrapping, psi without
+#: scipy, random streams no longer keyed on quantifier settings (same model, other random draws).
+MODEL_VERSION = "2"
 
 from .params import ParameterError, Params  # noqa: E402
 from .state import Tissue  # noqa: E402
