@@ -338,6 +338,18 @@ def _accept(c: _Ctx, trial) -> float:
     return decrease
 
 
+def _tangent_gradient(c: _Ctx):
+    """The link-tangent projection of the current gradient (the gTY, gTth of :func:`_stationary`,
+    without the contact multipliers and norms of the residual); updates the multipliers c.mu."""
+    if not len(c.pairs):
+        return c.gY, c.gth
+    p = c.params
+    gTY, gTth = c.gY.copy(), c.gth.copy()
+    c.cg_total += _tangent_links(c.th, c.pairs, c.ell, p.solver_theta_factor, gTY, gTth, c.mu, p.solver_cg_rtol,
+                                 p.solver_cg_max_iter, c.starts)
+    return gTY, gTth
+
+
 def _stationary(c: _Ctx):
     """Relative KKT residual at the current iterate (:mod:`.stationarity`); the reduced gradient."""
     rho, rX, gTY, gTth = _residual(c.X, c.R, c.Y, c.th, c.gX, c.gY, c.gth, c.pairs, c.ell, c.starts, c.L,
@@ -357,10 +369,15 @@ def _loop_projected_gradient(c: _Ctx) -> None:
     last_scale = scale
     while c.iterations < p.solver_max_iter:
         c.iterations += 1
-        rho, _, gTY, gTth = _stationary(c)
-        if p.solver_energy_rtol == 0.0 and rho <= p.solver_residual_rtol:
-            c.converged = True  # the stationarity stop, when the historic energy-stall test is off
-            break
+        if p.solver_energy_rtol == 0.0:
+            rho, _, gTY, gTth = _stationary(c)
+            if rho <= p.solver_residual_rtol:
+                c.converged = True  # the stationarity stop, when the historic energy-stall test is off
+                break
+        else:
+            # the energy-stall stop needs only the tangent gradient; relax computes the residual of
+            # the returned iterate once, at the end (the same gTY, gTth and mu as _stationary)
+            gTY, gTth = _tangent_gradient(c)
         accepted = False
         first = True
         while scale >= p.solver_min_step_factor:
