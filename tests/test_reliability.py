@@ -286,7 +286,12 @@ def test_recorded_constraint_health_is_that_of_the_saved_states(small):
     for key in ("hom", "rec"):
         run = io.read_run(small[key])
         ts = run.timeseries
-        assert len(ts["t"]) == (1 + round(4 / 0.05) if key == "hom" else 1 + round(0.5 / 0.05))
+        # one row per record_every steps, at the last step and at every snapshot, plus the start
+        steps = round((4 if key == "hom" else 0.5) / 0.05)
+        every = run.params.record_every
+        snap_steps = {round((s.t - ts["t"][0]) / 0.05) for s in run.snapshots if s.t > ts["t"][0]}
+        recorded = {k for k in range(1, steps + 1) if k % every == 0} | {steps} | snap_steps
+        assert every > 1 and len(ts["t"]) == 1 + len(recorded), (len(ts["t"]), sorted(recorded))
         checked = 0
         for snap in run.snapshots:
             rows = np.flatnonzero(np.isclose(ts["t"], snap.t, rtol=0, atol=1e-9))

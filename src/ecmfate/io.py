@@ -96,6 +96,18 @@ def _git_commit() -> str:
         return "unknown"
 
 
+def _command(argv) -> list[str]:
+    """The command line as typed: the program as ``ecmfate`` however it was started (the console
+    script or ``python -m ecmfate``, whose argv[0] is the path of the installed __main__.py), so that
+    the same command in two checkouts or environments records the same line."""
+    argv = [str(a) for a in argv]
+    if argv:
+        prog = Path(argv[0])
+        if prog.name == "ecmfate" or (prog.name == "__main__.py" and prog.parent.name == "ecmfate"):
+            argv[0] = "ecmfate"
+    return argv
+
+
 def provenance(seed=None, command: Iterable[str] | None = None, **extra) -> dict:
     """Provenance record stored with every file (the ``created`` timestamp is the only
     entry that differs between two identical runs in the same environment; ``numba_threads``
@@ -115,7 +127,7 @@ def provenance(seed=None, command: Iterable[str] | None = None, **extra) -> dict
         "h5py": h5py.__version__,
         "platform": platform.platform(),
         "numba_threads": numba.get_num_threads(),  # NUMBA_NUM_THREADS of the run
-        "command": list(sys.argv if command is None else command),
+        "command": _command(sys.argv if command is None else command),
         "seed": seed,
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
     }

@@ -208,7 +208,7 @@ def _run_phase(tissue: Tissue, params: Params, gen: np.random.Generator, duratio
             raise SimulationError(f"{label} failed at t = {t_now:.4f} t_ref (step {step}): {exc}") from None
         tissue.t = t_now
         tissue.phase = phase
-        if step % params.record_every == 0 or step == n_steps:
+        if step % params.record_every == 0 or step == n_steps or step in snap_at:  # every snapshot has its row
             rows.append({**_row(tissue, info, params), **_diag_row(tissue, f, params)})
         if step in snap_at:
             snaps.append(tissue.copy())
