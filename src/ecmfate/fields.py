@@ -152,25 +152,28 @@ def grid_gradient(grid: np.ndarray, box_length: float):
 
 # ------------------------------------------------------------------ interpolation
 @njit(cache=True)
+def _bilinear(x, y, half, dx, n):
+    """The 4 periodic nodes around (x, y) and their bilinear weights:
+    (i0, j0, i1, j1, w00, w10, w11, w01)."""
+    fx = (x + half) / dx
+    fy = (y + half) / dx
+    i0 = int(np.floor(fx))
+    j0 = int(np.floor(fy))
+    ax = fx - i0
+    ay = fy - j0
+    i0 = i0 % n
+    j0 = j0 % n
+    return (i0, j0, (i0 + 1) % n, (j0 + 1) % n,
+            (1.0 - ax) * (1.0 - ay), ax * (1.0 - ay), ax * ay, (1.0 - ax) * ay)
+
+
+@njit(cache=True)
 def _interp(grids, points, L, out):
     n = grids.shape[1]
     half = 0.5 * L
     dx = L / n
     for p in range(points.shape[0]):
-        fx = (points[p, 0] + half) / dx
-        fy = (points[p, 1] + half) / dx
-        i0 = int(np.floor(fx))
-        j0 = int(np.floor(fy))
-        ax = fx - i0
-        ay = fy - j0
-        i0 = i0 % n
-        j0 = j0 % n
-        i1 = (i0 + 1) % n
-        j1 = (j0 + 1) % n
-        w00 = (1.0 - ax) * (1.0 - ay)
-        w10 = ax * (1.0 - ay)
-        w11 = ax * ay
-        w01 = (1.0 - ax) * ay
+        i0, j0, i1, j1, w00, w10, w11, w01 = _bilinear(points[p, 0], points[p, 1], half, dx, n)
         for g in range(grids.shape[0]):
             out[p, g] = (w00 * grids[g, i0, j0] + w10 * grids[g, i1, j0]
                          + w11 * grids[g, i1, j1] + w01 * grids[g, i0, j1])
@@ -368,20 +371,7 @@ def _edge_rate_kernel(rho, gx, gy, points, L, nu_star, rho0, L_c0, h_s, rho_s, o
     half = 0.5 * L
     dx = L / n
     for p in range(points.shape[0]):
-        fx = (points[p, 0] + half) / dx
-        fy = (points[p, 1] + half) / dx
-        i0 = int(np.floor(fx))
-        j0 = int(np.floor(fy))
-        ax = fx - i0
-        ay = fy - j0
-        i0 = i0 % n
-        j0 = j0 % n
-        i1 = (i0 + 1) % n
-        j1 = (j0 + 1) % n
-        w00 = (1.0 - ax) * (1.0 - ay)
-        w10 = ax * (1.0 - ay)
-        w11 = ax * ay
-        w01 = (1.0 - ax) * ay
+        i0, j0, i1, j1, w00, w10, w11, w01 = _bilinear(points[p, 0], points[p, 1], half, dx, n)
         r = w00 * rho[i0, j0] + w10 * rho[i1, j0] + w11 * rho[i1, j1] + w01 * rho[i0, j1]
         vx = w00 * gx[i0, j0] + w10 * gx[i1, j0] + w11 * gx[i1, j1] + w01 * gx[i0, j1]
         vy = w00 * gy[i0, j0] + w10 * gy[i1, j0] + w11 * gy[i1, j1] + w01 * gy[i0, j1]

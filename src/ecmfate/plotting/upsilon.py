@@ -20,6 +20,7 @@ import pandas as pd
 from matplotlib.figure import Figure
 
 from ..outcomes import OUTCOMES, REGENERATION_MAX, SCAR_CELL_RATIO, SCAR_LINK_RATIO, classify_outcome, outcome_table
+from ..outcomes import _check as _check_table
 from .style import fmt_number, nu_f_colours, use_style
 
 __all__ = ["upsilon_vs_Pf", "upsilon_panels", "phase_map", "classify_outcome", "outcome_table", "summarise",
@@ -30,15 +31,8 @@ _NEEDED = ("nu_f", "P_f", "seed", "upsilon")
 
 # ---------------------------------------------------------------------- data helpers
 def _check(df: pd.DataFrame, needed=_NEEDED, region: str | None = None, what="upsilon_vs_Pf") -> pd.DataFrame:
-    missing = [c for c in needed if c not in df.columns]
-    if missing:
-        raise ValueError(f"{what}: the table lacks column(s) {missing} (has {list(df.columns)})")
-    if "region" in df.columns:
-        if region is not None:
-            df = df[df["region"] == region]
-        elif df["region"].nunique() > 1:
-            raise ValueError(f"{what}: the table mixes regions {sorted(df['region'].unique())}; pass region=")
-    return df
+    """The table's rows of ``region`` after checking its columns (:func:`ecmfate.outcomes._check`)."""
+    return _check_table(df, needed, region, what)
 
 
 def summarise(df: pd.DataFrame, by=("nu_f", "P_f")) -> pd.DataFrame:
