@@ -73,25 +73,8 @@ def _project_cells_kernel(X, R, cc, L, tol, max_sweeps):
 
 
 @njit(cache=True)
-def _link_errors_max(Y, theta, links, ell, L):
-    worst = 0.0
-    for p in range(links.shape[0]):
-        k = links[p, 0]
-        m = links[p, 1]
-        dx = Y[k, 0] - Y[m, 0]
-        dy = Y[k, 1] - Y[m, 1]
-        dx -= L * math.floor(dx / L + 0.5)
-        dy -= L * math.floor(dy / L + 0.5)
-        px = dx + ell[p, 0] * math.cos(theta[k]) - ell[p, 1] * math.cos(theta[m])
-        py = dy + ell[p, 0] * math.sin(theta[k]) - ell[p, 1] * math.sin(theta[m])
-        e = math.sqrt(px * px + py * py)
-        if e > worst:
-            worst = e
-    return worst
-
-
-@njit(cache=True)
 def _link_error(Y, theta, links, ell, L, c):
+    """Psi_c = Y_k + ell_km omega_k - Y_m - ell_mk omega_m of link c (minimal image), as (x, y)."""
     k = links[c, 0]
     m = links[c, 1]
     dx = Y[k, 0] - Y[m, 0]
@@ -101,6 +84,17 @@ def _link_error(Y, theta, links, ell, L, c):
     px = dx + ell[c, 0] * math.cos(theta[k]) - ell[c, 1] * math.cos(theta[m])
     py = dy + ell[c, 0] * math.sin(theta[k]) - ell[c, 1] * math.sin(theta[m])
     return px, py
+
+
+@njit(cache=True)
+def _link_errors_max(Y, theta, links, ell, L):
+    worst = 0.0
+    for p in range(links.shape[0]):
+        px, py = _link_error(Y, theta, links, ell, L, p)
+        e = math.sqrt(px * px + py * py)
+        if e > worst:
+            worst = e
+    return worst
 
 
 @njit(cache=True)
@@ -161,14 +155,7 @@ def _links_residual(Y, theta, links, ell, L, psi):
     """psi[c] = Psi_c (minimal image); returns max_c |Psi_c|."""
     worst = 0.0
     for c in range(links.shape[0]):
-        k = links[c, 0]
-        m = links[c, 1]
-        dx = Y[k, 0] - Y[m, 0]
-        dy = Y[k, 1] - Y[m, 1]
-        dx -= L * math.floor(dx / L + 0.5)
-        dy -= L * math.floor(dy / L + 0.5)
-        px = dx + ell[c, 0] * math.cos(theta[k]) - ell[c, 1] * math.cos(theta[m])
-        py = dy + ell[c, 0] * math.sin(theta[k]) - ell[c, 1] * math.sin(theta[m])
+        px, py = _link_error(Y, theta, links, ell, L, c)
         psi[c, 0] = px
         psi[c, 1] = py
         e = math.sqrt(px * px + py * py)
