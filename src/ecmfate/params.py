@@ -127,18 +127,6 @@ class Params:
                                      "issue 12 target: stationarity to 1 % of the gradient norm; the "
                                      "projected-gradient method uses it only with solver_energy_rtol = 0 "
                                      "(otherwise it keeps its energy-stall test, results unchanged)")
-    solver_alm_penalty: float = _d(200.0, "penalty kappa of the 'augmented_lagrangian' minimiser (energy per "
-                                   "length^2, for the links and the cell contacts)",
-                                   "pure numerics (issue 12): of the order of the stiffness W~/(2 g delta) "
-                                   "of the rounded support kinks, so that neither dominates the conditioning")
-    solver_alm_feasibility: float = _d(0.5, "the 'augmented_lagrangian' minimiser updates its multipliers until "
-                                       "every constraint is within this fraction of overlap_tol / link_tol",
-                                       "pure numerics: a margin below the tolerances that relax enforces")
-    solver_alm_update_every: int = _d(5, "while a constraint is outside its target, the 'augmented_lagrangian' "
-                                      "minimiser also updates its multipliers every this many iterations once "
-                                      "the residual is below 10 solver_residual_rtol",
-                                      "pure numerics: keeps a slowly opening link from drifting while the "
-                                      "inner minimisation creeps")
     solver_lbfgs_memory: int = _d(8, "number of (step, gradient change) pairs kept by the 'lbfgs' minimiser",
                                   "pure numerics: usual L-BFGS range 5-20")
     overlap_tol: float = _d(1e-3, "allowed relative cell overlap (R_i+R_j-|X_i-X_j|)/(R_i+R_j)",

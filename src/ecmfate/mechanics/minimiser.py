@@ -10,7 +10,6 @@ from numba import njit
 
 from ..params import Params
 from ..state import Tissue
-from .augmented_lagrangian import loop_augmented_lagrangian
 from .constraints import _link_clusters, _project, _tangent_links, _violations, constraint_violations
 from .energy import _eval
 from .neighbour_lists import NeighbourLists, _rebuild, update_neighbour_lists
@@ -236,8 +235,6 @@ def relax(tissue: Tissue, params: Params, nl: NeighbourLists | None = None) -> t
         _loop_projected_gradient(ctx)
     elif params.solver_method == "lbfgs":
         _loop_lbfgs(ctx)
-    elif params.solver_method == "augmented_lagrangian":
-        loop_augmented_lagrangian(ctx)
     else:
         raise ValueError(f"params.solver_method must be 'projected_gradient' or 'lbfgs', got {params.solver_method!r}")
     best = ctx.best
@@ -298,7 +295,6 @@ class _Ctx:
     rho_cur: float | None = None
     best_is_current: bool = True
     scale_out: float = 1.0
-    outer: int = 0
 
 
 def _try(c: _Ctx, dX, dY, dth, tau, tau_th):

@@ -39,11 +39,10 @@ from .strength import cell_fiber_strength_reference
 
 
 @njit(cache=True)
-def _contact_nnls(X, R, cc, L, gX, gap_tol, sweeps, rX, lam):
+def _contact_nnls(X, R, cc, L, gX, gap_tol, sweeps, rX):
     """rX = gX + sum_p lambda_p grad Phi_p minimised over lambda >= 0 by projected Gauss-Seidel
     (exact coordinate minimisation per touching pair p = (i, j), grad_Xi Phi = -u, grad_Xj Phi = +u,
-    u = (X_i - X_j)/|X_i - X_j|); the multipliers are returned in lam (length len(cc), 0 on pairs
-    that do not touch). Returns the number of touching pairs."""
+    u = (X_i - X_j)/|X_i - X_j|). Returns the number of touching pairs."""
     for i in range(X.shape[0]):
         rX[i, 0] = gX[i, 0]
         rX[i, 1] = gX[i, 1]
@@ -51,7 +50,7 @@ def _contact_nnls(X, R, cc, L, gX, gap_tol, sweeps, rX, lam):
     ux = np.empty(np_)
     uy = np.empty(np_)
     act = np.zeros(np_, np.uint8)
-    lam[:] = 0.0
+    lam = np.zeros(np_)
     n_act = 0
     for p in range(np_):
         i = cc[p, 0]
@@ -109,7 +108,7 @@ def _residual(X, R, Y, th, gX, gY, gth, pairs, ell, starts, L, params: Params, n
         gTY, gTth = gY, gth
     rX = np.empty_like(gX)
     if len(X) > 1:
-        _contact_nnls(X, R, nl.cell_cell, L, gX, params.overlap_tol, 50, rX, np.empty(len(nl.cell_cell)))
+        _contact_nnls(X, R, nl.cell_cell, L, gX, params.overlap_tol, 50, rX)
     else:
         rX[:] = gX
     rn2 = float(np.sum(rX * rX) + np.sum(gTY * gTY) + w * np.sum(gTth * gTth))
