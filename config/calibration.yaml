@@ -27,7 +27,7 @@
 calibration:
   seeds: [1, 2, 3]
   screen: true          # true: every variant runs seeds[0] only, except the `confirm` variants
-  confirm: [baseline]   # after the screen: list the promising variants here to run every seed
+  confirm: [baseline, no_cap, smooth_4, smooth_8, smooth_4_N19]   # the screen's best (see docs/model.md §6.5)
   region: wound         # region of the quantifiers in the summary (wound | domain)
   base: {}              # overrides shared by every variant
 
@@ -52,15 +52,35 @@ calibration:
     # N_a against the smoothing length and the grid size (one regular case: the homeostasis is the point)
     smooth_1: {set: {cell_population_cap: never, density_smoothing_length: 1.0}, cases: [fig3_I],
                note: "N_a scan: smoothing over about one PIC box"}
-    smooth_4_N19: {set: {cell_population_cap: never, density_smoothing_length: 4.0, N_omega: 361}, cases: [fig3_I],
-                   note: "N_a scan: smoothing 4 on a 19 x 19 PIC grid"}
+    smooth_4_N19: {set: {cell_population_cap: never, density_smoothing_length: 4.0, N_omega: 361},
+                   note: "smoothing 4 on a 19 x 19 PIC grid (N_Omega = 361: not the paper's 1444)"}
+    # --- second screening round (after the first: regeneration only without the cap, only in the
+    #     dynamic tissue, except smooth_4_N19 at fig3_I)
+    smooth_8: {set: {cell_population_cap: never, density_smoothing_length: 8.0},
+               note: "nu_a(X) alone on densities smoothed over 8 (8.4 PIC boxes)"}
+    no_cap_N19: {set: {cell_population_cap: never, N_omega: 361},
+                 note: "nu_a(X) alone on a 19 x 19 PIC grid, no smoothing (N_Omega = 361)"}
+    hcap:     {set: {cell_population_cap: homeostasis},
+               note: "cap at N_a during the homeostasis only, nu_a(X) alone after the cut"}
+    hcap_smooth_4: {set: {cell_population_cap: homeostasis, density_smoothing_length: 4.0},
+                    note: "cap during the homeostasis only, densities smoothed over 4"}
+    hcap_smooth_8: {set: {cell_population_cap: homeostasis, density_smoothing_length: 8.0},
+                    note: "cap during the homeostasis only, densities smoothed over 8"}
+    # --- third round: rho_0 of g = |grad rho|/(rho + rho_0) (not in the paper; default 0.01) sets how
+    #     far into the empty wound nu_f(X) fires, hence how fast diamonds fill it (docs/model.md §6.5)
+    rho0_003: {set: {rho0: 0.03}, note: "rho_0 = 0.03 (cap as baseline)"}
+    rho0_006: {set: {rho0: 0.06}, note: "rho_0 = 0.06 (cap as baseline)"}
+    smooth_4_rho0_003: {set: {cell_population_cap: never, density_smoothing_length: 4.0, rho0: 0.03},
+                        note: "smooth_4 with rho_0 = 0.03"}
+    smooth_4_rho0_006: {set: {cell_population_cap: never, density_smoothing_length: 4.0, rho0: 0.06},
+                        note: "smooth_4 with rho_0 = 0.06"}
     # --- the homeostasis protocol
     hom_80:   {set: {t_homeostasis: 80.0}, note: "homeostasis twice as long"}
     seeded:   {set: {homeostasis_start: seeded}, note: "N_a cells present from t = 0 and growing"}
     # --- the minimiser's convergence
     energy_rtol_1e5: {set: {solver_energy_rtol: 1.0e-5}, note: "energy-stall test 10x tighter"}
-    converged: {set: {solver_method: lbfgs, solver_residual_rtol: 1.0e-3},
-                note: "L-BFGS to a relative KKT residual of 0.1 % (issue 12)"}
+    # (an L-BFGS variant to a KKT residual of 1e-3 is not in the study: one reconstruction takes > 8 min
+    #  with it, docs/performance.md; the 10x tighter energy test above is the affordable check)
     # --- mechanics
     c1_1:     {set: {c1: 1.0}, note: "soft alignment of linked fibres"}
     c1_20:    {set: {c1: 20.0}, note: "stiff alignment of linked fibres"}
