@@ -11,18 +11,14 @@
 # The main config's `tissues` (chi_l, nu_d) and `model:` overrides apply; `base:` below comes next,
 # then the variant's `set:`. Numbers must be YAML numbers (1.0e-3, not 1e-3).
 #
-# Run time (estimate, one core per job; from the measured per-run times at paper size: homeostasis
-# ~6 s, reconstruction 13-20 s, plus ~10 % for the run diagnostics, ~2 s of start-up per job):
-#   one variant x one seed = 3 homeostases (regular, moderate, dynamic) + 3 injuries + 6
-#   reconstructions (+ quantifiers) = 12 jobs, ~20 + 3 + 6 x 18 + 24 ~ 155 core-s;
-#   variants without the cap keep ~650 cells (x ~1.5), t_homeostasis 80 adds ~20 s, the converged
-#   minimiser may cost x 2-5 (unmeasured: screen it first).
-#   screen (screen: true, 13 variants x 1 seed, plus 2 one-case N_a-scan variants ~ 40 core-s each)
-#   ~ 13 x 155 + 2 x 40 + ~700 extra ~ 2800 core-s ~ 24 min on 2 cores;
-#   confirm (the `confirm` variants with seeds 2 and 3): ~ 2 x 155 = 310 core-s ~ 2.6 min per variant
-#   on 2 cores; three confirmed variants ~ 8 min. Screen + confirm of 3 ~ 32 min < 45 min on 2 cores.
-#   Full study without screening (screen: false): 13 x 3 x 155 + ~2300 ~ 8300 core-s ~ 70 min: too long
-#   for 2 cores in 45 min; screen first.
+# Run time, measured (2026-12-15, paper size, 2 cores, `snakemake calibration --cores 2`): the whole
+# plan below (23 variants; 97 homeostases, 97 injuries, 193 reconstructions) ran in four rounds as the
+# study went: the first screen (15 variants x 1 seed; 8.7 min on one core, then 9.0 min on two), the
+# second round (6 variants) 5.7 min, the confirmation (4 variants x seeds 2, 3) 8.8 min, the third round
+# (4 rho_0 variants) 4.6 min: about 33 min on 2 cores in all. Jobs: 3264 core-s (logs/benchmarks/
+# calibration/); one variant x one seed
+# costs 60-100 core-s with the cap and ~250 core-s without it (no_cap: ~700 cells, 3.4x slower
+# reconstructions). Results and the choice they led to: docs/model.md §6.5.
 
 calibration:
   seeds: [1, 2, 3]

@@ -152,3 +152,23 @@ def test_diagnose_refuses_a_file_without_diagnostics(tiny_run, capsys):
     assert cli.main(["diagnose", str(tiny_run / "old.h5"), "-o", str(tiny_run / "old.png")]) == 2
     assert "diagnostic column" in capsys.readouterr().err
     assert not (tiny_run / "old.png").exists()
+
+
+def test_nu_a_link_bound_against_a_brute_force_maximum():
+    """psi(-Delta/(rho_s h_s))^2 is the maximum over rho (and rho_R = 0) of the two density factors
+    of nu_a(X) when rho_l = rho + Delta; link_excess counts Delta from fibres and links."""
+    from ecmfate.diagnostics import link_excess, nu_a_link_bound
+    from ecmfate.fields import nu_a_factors
+
+    p = Params()
+    rho = np.linspace(0.0, 1.5, 300001)
+    for delta in (-0.2, -0.05, 0.0, 0.01, 0.05, 0.17, 0.3):
+        f_l, f_R, f_rho = nu_a_factors(rho, rho + delta, np.zeros_like(rho), p)
+        brute = float(np.max(f_l * f_R * f_rho))
+        assert nu_a_link_bound(delta, p) == pytest.approx(brute, rel=1e-6, abs=1e-300)
+    # a wound of diamonds only: two links per element, Delta = n_fibers / (5 area)
+    assert link_excess(400, 400, 650.0) == pytest.approx(400 / (5 * 650.0))
+    assert link_excess(813, 196, 650.0) < 0  # the pre-injury wound of docs/model.md: births possible
+    assert nu_a_link_bound(link_excess(900, 740, 650.0), p) < 2e-6
+    with pytest.raises(ValueError, match="area"):
+        link_excess(1, 1, 0.0)

@@ -29,7 +29,7 @@ from .quantifiers import crossing_points, region_mask
 from .state import Tissue
 
 __all__ = ["BANDS", "DIAGNOSTIC_COLUMNS", "INT_COLUMNS", "band_row", "node_band_masks", "band_masks",
-           "nu_a_maps", "diagnostic_series"]
+           "nu_a_maps", "diagnostic_series", "link_excess", "nu_a_link_bound"]
 
 BANDS = ("wound", "intact")
 _QUANTITIES = ("n_cells", "n_fibers", "n_links", "n_signals", "link_fraction", "psi_rho_l", "psi_rho_R", "psi_rho",
@@ -95,3 +95,30 @@ def diagnostic_series(timeseries: dict) -> dict[str, np.ndarray]:
         raise ValueError(f"the time series lack the diagnostic column(s) {missing[:4]}"
                          f"{' ...' if len(missing) > 4 else ''}: rerun the simulation with this ecmfate version")
     return {c: np.asarray(timeseries[c]) for c in ("t", *DIAGNOSTIC_COLUMNS)}
+
+
+def link_excess(n_fibers, n_links, area: float):
+    """Delta = rho_l - rho of a region from its fibres' links alone (paper, "PIC method": a cell
+    weighs 1 in rho and in rho_l, fibre k weighs 1/5 in rho and N_k/5 in rho_l, N_k its number of
+    links, and sum_k N_k = 2 n_links): Delta = (2 n_links - n_fibers) / (5 area), whatever the cells.
+    Arrays are accepted (time series)."""
+    if area <= 0:
+        raise ValueError(f"link_excess: the region's area must be > 0, got {area}")
+    return (2.0 * np.asarray(n_links, float) - np.asarray(n_fibers, float)) / (5.0 * area)
+
+
+def nu_a_link_bound(delta, params: Params):
+    """Upper bound on nu_a(X) / nu_a* where rho_l - rho = delta (:func:`link_excess`):
+
+        psi((1 - 2 rho_l/rho_s)/h_s) psi((1 - 2 rho_R/rho_s)/h_s) psi((2 rho/rho_s - 1)/h_s)
+            <= psi(-delta / (rho_s h_s))^2 .
+
+    The first and last arguments a, b sum to -2 delta/(rho_s h_s) for every rho; log psi is concave,
+    so psi(a) psi(b) is largest at a = b; the rho_R factor is at most 1. The bound holds point by
+    point with the local excess delta(X) = rho_l(X) - rho(X); from a region's counts
+    (:func:`link_excess`) it is the value at the region's mean densities, which the nodes see when
+    the fields are smooth on the region's scale. Where diamonds fill space uniformly (every element
+    has two links: delta = n_fibers/(5 area) > 0) it is tiny, e.g. delta = 0.17 gives 1.2e-6 at
+    rho_s = 0.5, h_s = 0.1 (docs/model.md sec. 6.5)."""
+    z = -np.asarray(delta, float) / (params.rho_s * params.h_s)
+    return (0.5 * (1.0 + np.tanh(z))) ** 2

@@ -15,7 +15,7 @@ from typing import Sequence
 import numpy as np
 from matplotlib.figure import Figure
 
-from ..diagnostics import BANDS, diagnostic_series, nu_a_maps
+from ..diagnostics import BANDS, diagnostic_series, link_excess, nu_a_link_bound, nu_a_maps
 from ..fields import compute_fields
 from ..params import Params
 from ..state import Tissue
@@ -77,6 +77,10 @@ def diagnostic_figure(timeseries: dict, snapshots: Sequence[Tissue], params: Par
                  rf"$\nu_d$ = {params.nu_d:g}")
     lines.append(f"cap: {params.cell_population_cap}, smoothing {params.density_smoothing_length:g}, "
                  f"start: {params.homeostasis_start}")
+    for b in BANDS:  # each band is half of Omega
+        d = float(link_excess(ts[f"{b}_n_fibers"][-1], ts[f"{b}_n_links"][-1], 0.5 * params.domain_area))
+        lines.append(rf"{b}: links make $\rho_\ell - \rho$ = {d:+.3f} on average ($\nu_a/\nu_a^* \leq$ "
+                     f"{float(nu_a_link_bound(d, params)):.2g} where the excess is that)")
     info.text(0.0, 1.0, "\n".join(lines), va="top", ha="left", fontsize="small", transform=info.transAxes)
 
     end = homeostasis_end(snapshots)
