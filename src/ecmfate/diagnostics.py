@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .fields import Fields, cell_fields, compute_fields, nu_a_factors
+from .fields import Fields, cell_fields, compute_fields, nu_a_factors, psi
 from .params import Params
 from .quantifiers import crossing_points, region_mask
 from .state import Tissue
@@ -120,5 +120,4 @@ def nu_a_link_bound(delta, params: Params):
     the fields are smooth on the region's scale. Where diamonds fill space uniformly (every element
     has two links: delta = n_fibers/(5 area) > 0) it is tiny, e.g. delta = 0.17 gives 1.2e-6 at
     rho_s = 0.5, h_s = 0.1 (docs/model.md sec. 6.5)."""
-    z = -np.asarray(delta, float) / (params.rho_s * params.h_s)
-    return (0.5 * (1.0 + np.tanh(z))) ** 2
+    return psi(-np.asarray(delta, float) / (params.rho_s * params.h_s)) ** 2
