@@ -17,14 +17,17 @@ import argparse
 import json
 import os
 import time
+from pathlib import Path
 
 os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+
+import yaml  # noqa: E402
 
 from ecmfate import protocols, quantifiers  # noqa: E402
 from ecmfate.params import Params  # noqa: E402
 
-TISSUES = {"regular": dict(chi_l=0.1, nu_d=1e-3), "moderate": dict(chi_l=0.35, nu_d=1e-2),
-           "dynamic": dict(chi_l=0.35, nu_d=1e-1)}
+#: the tissue types (chi_l, nu_d) of the paper grid, read from the grid's own config
+TISSUES = yaml.safe_load((Path(__file__).resolve().parents[1] / "config" / "config.yaml").read_text())["tissues"]
 
 PROBES = [  # (label, overrides)
     ("defaults", {}),
