@@ -750,3 +750,112 @@ def test_lbfgs_relax_converges_and_is_deterministic(relaxed):
     assert ic.residual <= 1e-3 and ic.neighbour_lists is ia.neighbour_lists
     with pytest.raises(ValueError, match="solver_method"):
         M.relax(t0, q.replace(solver_method="newton"))
+
+
+# ------------------------------------------------ exact link multipliers and per-cluster projection
+def _rhombus(phi, L=20.0):
+    """A closed loop of 4 linked fibres (sides of length 1, links at the vertices, l = +-0.5) with
+    half opening angle phi: phi -> 0 is the flat diamond, a singular configuration of the linkage."""
+    a, b = math.cos(phi), math.sin(phi)
+    V = np.array([[-a, 0.0], [0.0, b], [a, 0.0], [0.0, -b]])
+    Y = np.array([(V[k] + V[(k + 1) % 4]) / 2 for k in range(4)])
+    th = np.array([math.atan2(*(V[(k + 1) % 4] - V[k])[::-1]) for k in range(4)])
+    pairs = np.array([[0, 1], [1, 2], [2, 3], [0, 3]])
+    ell = np.array([[0.5, -0.5], [0.5, -0.5], [0.5, -0.5], [-0.5, 0.5]])
+    return Y, th, pairs, ell
+
+
+@pytest.mark.parametrize("phi", [0.4, 1e-3, 1e-6, 0.0])
+def test_direct_link_multipliers_match_lstsq_twin_on_singular_loops(params, phi):
+    """The dense per-cluster solve of (J M J^T) mu = J M g gives the least-squares reduced
+    gradient also when the loop is (nearly) flat, where J M J^T is (nearly) singular."""
+    Y, th, pairs, ell = _rhombus(phi)
+    assert np.abs(M.links_residual_reference(Y, th, pairs, ell, 20.0)).max() < 1e-12
+    order, starts = M._link_clusters(pairs, 4)
+    assert len(starts) == 2
+    w = params.solver_theta_factor
+    rng = np.random.default_rng(3)
+    gY, gth = rng.normal(size=(4, 2)), rng.normal(size=4)
+    rY, rth, _ = M.tangent_projection_reference(th, pairs, ell, w, gY, gth)
+    gY2, gth2, mu = gY.copy(), gth.copy(), np.zeros((4, 2))
+    assert M._tangent_links(th, pairs, ell, w, gY2, gth2, mu, 1e-5, 1000, starts, M.DIRECT_MAX_LINKS) == 0  # no CG
+    scale = math.sqrt(np.sum(gY**2) + w * np.sum(gth**2))
+    err = math.sqrt(np.sum((gY2 - rY)**2) + w * np.sum((gth2 - rth)**2))
+    # Cholesky of the normal equations: accurate to ~ eps cond(J M J^T) ~ 1e-16 / sigma_min^2
+    assert err <= (1e-4 if phi == 1e-6 else 1e-7) * scale
+    # the reduced gradient is orthogonal (in M) to every constraint gradient: no link component left
+    J = M.links_jacobian_reference(th, pairs, ell, 4)
+    Mw = np.concatenate([np.ones(8), np.full(4, w)])
+    assert np.abs(J @ (Mw * np.concatenate([gY2.ravel(), gth2]))).max() <= 1e-9 * scale
+
+
+def test_direct_link_multipliers_match_cg_on_random_clusters(params):
+    """On a well-conditioned random network the dense solve and PCG agree (CG to a tight tolerance)."""
+    t = _linked_tissue(params, 21)
+    order, starts = M._link_clusters(t.pairs, t.n_fibers)
+    pairs, ell = t.pairs[order], t.ell[order]
+    _, _, gY, gth = M.energy_and_gradient(t, params)
+    w = params.solver_theta_factor
+    a = (gY.copy(), gth.copy(), np.zeros((len(pairs), 2)))
+    b = (gY.copy(), gth.copy(), np.zeros((len(pairs), 2)))
+    M._tangent_links(t.theta, pairs, ell, w, *a, 1e-12, 100000, starts, M.DIRECT_MAX_LINKS)
+    M._tangent_links(t.theta, pairs, ell, w, *b, 1e-12, 100000, starts, 0)
+    rY, rth, _ = M.tangent_projection_reference(t.theta, pairs, ell, w, gY, gth)
+    np.testing.assert_allclose(a[0], rY, atol=1e-8)
+    np.testing.assert_allclose(a[1], rth, atol=1e-8)
+    np.testing.assert_allclose(a[0], b[0], atol=1e-6)
+
+
+def test_cluster_link_errors_and_clusters_above_match_brute_force(params):
+    t = _linked_tissue(params, 22)
+    order, starts = M._link_clusters(t.pairs, t.n_fibers)
+    pairs, ell = t.pairs[order], t.ell[order]
+    rng = np.random.default_rng(1)
+    Y = t.Y + rng.normal(0, 2e-3, t.Y.shape)
+    th = t.theta + rng.normal(0, 2e-3, t.n_fibers)
+    per_link = np.hypot(*M.links_residual_reference(Y, th, pairs, ell, t.box_length).reshape(-1, 2).T)
+    want = np.array([per_link[a:b].max() for a, b in zip(starts[:-1], starts[1:])])
+    got = np.empty(len(starts) - 1)
+    M._cluster_link_errors(Y, th, pairs, ell, t.box_length, starts, got)
+    np.testing.assert_allclose(got, want, rtol=1e-12)
+    tol = float(np.median(want))
+    idx, sub = M._clusters_above(Y, th, pairs, ell, t.box_length, starts, tol)
+    above = [q for q in range(len(want)) if want[q] > tol]
+    assert 0 < len(above) < len(want)
+    assert idx.tolist() == [c for q in above for c in range(starts[q], starts[q + 1])]
+    assert np.diff(sub).tolist() == [int(starts[q + 1] - starts[q]) for q in above]
+    fc = M._fibre_clusters(pairs, starts, t.n_fibers)
+    for q in range(len(want)):
+        assert set(np.flatnonzero(fc == q)) == set(pairs[starts[q]:starts[q + 1]].ravel())
+    assert np.all(fc[np.setdiff1d(np.arange(t.n_fibers), pairs.ravel())] == -1)
+
+
+def test_gauss_seidel_trigger_leaves_clusters_within_it_untouched(params):
+    """With a trigger, the sweeps project only the clusters whose error exceeds it."""
+    t = _linked_tissue(params, 22)
+    order, starts = M._link_clusters(t.pairs, t.n_fibers)
+    pairs, ell = t.pairs[order], t.ell[order]
+    rng = np.random.default_rng(2)
+    Y0 = t.Y + rng.normal(0, 2e-3, t.Y.shape)
+    th0 = t.theta + rng.normal(0, 2e-3, t.n_fibers)
+    err = np.empty(len(starts) - 1)
+    M._cluster_link_errors(Y0, th0, pairs, ell, t.box_length, starts, err)
+    es = np.sort(err)
+    trig = float(0.5 * (es[len(es) // 2] + es[len(es) // 2 + 1]))  # between two clusters' errors
+    Y, th = Y0.copy(), th0.copy()
+    M._project_links_gs(Y, th, pairs, ell, t.box_length, params.solver_theta_factor, 1e-9, 200, starts, trig)
+    after = np.empty_like(err)
+    M._cluster_link_errors(Y, th, pairs, ell, t.box_length, starts, after)
+    fc = M._fibre_clusters(pairs, starts, t.n_fibers)
+    for q in range(len(err)):
+        f = fc == q
+        if err[q] <= trig:
+            assert after[q] == err[q] and np.array_equal(Y[f], Y0[f]) and np.array_equal(th[f], th0[f])
+        else:
+            assert after[q] < 0.5 * err[q]  # swept (a loop may need the Newton projection to finish)
+    assert np.sum(after[err > trig] <= 1e-9) >= 0.5 * np.sum(err > trig)
+    # trigger 0 is the historic behaviour (every cluster above the tolerance is swept)
+    Ya, tha, Yb, thb = Y0.copy(), th0.copy(), Y0.copy(), th0.copy()
+    M._project_links_gs(Ya, tha, pairs, ell, t.box_length, params.solver_theta_factor, 1e-9, 200, starts)
+    M._project_links_gs(Yb, thb, pairs, ell, t.box_length, params.solver_theta_factor, 1e-9, 200, starts, 0.0)
+    assert np.array_equal(Ya, Yb) and np.array_equal(tha, thb)

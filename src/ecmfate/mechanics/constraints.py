@@ -98,16 +98,18 @@ def _link_errors_max(Y, theta, links, ell, L):
 
 
 @njit(cache=True)
-def _project_links_gs(Y, theta, links, ell, L, w_th, tol, max_sweeps, starts):
+def _project_links_gs(Y, theta, links, ell, L, w_th, tol, max_sweeps, starts, trigger=0.0):
     """Nonlinear Gauss-Seidel (SHAKE) on Psi_km = 0, cluster by cluster (links grouped by the
     connected components of the link graph, ``starts`` from :func:`_link_clusters`). With
     q = (Y_k, theta_k, Y_m, theta_m), J = dPsi/dq = [I, ell_km omega_k_perp, -I, -ell_mk omega_m_perp]
     and mobility weights M = diag(1, 1, w_th, 1, 1, w_th), each link in turn is corrected by
     dq = -M J^T (J M J^T)^-1 Psi; a cluster is swept until its max |Psi| <= tol (at most
-    max_sweeps times). Returns (total sweeps, max |Psi|)."""
+    max_sweeps times); a cluster whose max |Psi| is at most ``trigger`` is left as it is. Returns
+    (total sweeps, max |Psi|)."""
     total = 0
     worst_all = 0.0
     tol2 = tol * tol
+    trig2 = trigger * trigger
     for q in range(starts.shape[0] - 1):
         a0 = starts[q]
         e0 = starts[q + 1]
@@ -117,7 +119,7 @@ def _project_links_gs(Y, theta, links, ell, L, w_th, tol, max_sweeps, starts):
             for c in range(a0, e0):
                 px, py = _link_error(Y, theta, links, ell, L, c)
                 worst = max(worst, px * px + py * py)
-            if worst <= tol2 or sweeps >= max_sweeps:
+            if worst <= tol2 or sweeps >= max_sweeps or (sweeps == 0 and worst <= trig2):
                 break
             sweeps += 1
             for c in range(a0, e0):
@@ -322,20 +324,112 @@ def _links_pcg(links, ell, pk, pm, P, w_th, b, lam, tol, max_cg, vY, vth, r, z, 
     return it
 
 
+#: link clusters of at most this many links get their multipliers by a dense factorisation
+#: (:func:`_links_direct`) in the stationarity residual and in the "lbfgs" minimiser, larger ones by
+#: CG. Numerics only; the largest cluster of the paper-size states measured has 30 links.
+DIRECT_MAX_LINKS = 64
+
+
 @njit(cache=True)
-def _links_solve(links, ell, pk, pm, P, w_th, b, lam, tol, max_cg, starts, vY, vth, eps):
+def _links_direct(links, ell, pk, pm, w_th, b, lam, a, e, loc):
+    """(J M J^T) lam = b for the links a..e-1 of one cluster by a dense Cholesky factorisation of
+    J M J^T (2 n_links square), pivots below 1e-14 of the largest diagonal entry dropped (their
+    lam component set to 0: a redundant link loop, where the system is singular but consistent).
+    Exact to rounding also on nearly singular linkages, where CG on the normal equations stops
+    with a large error in J^T lam. ``loc`` is an int work array of -1 (one entry per fibre),
+    restored on return."""
+    n_f = 0
+    for c in range(a, e):
+        for kk in (links[c, 0], links[c, 1]):
+            if loc[kk] < 0:
+                loc[kk] = n_f
+                n_f += 1
+    n = 2 * (e - a)
+    # J (n x 3 n_f) in the local numbering: columns Y (2 per fibre) then theta
+    J = np.zeros((n, 3 * n_f))
+    for c in range(a, e):
+        i = 2 * (c - a)
+        jk = loc[links[c, 0]]
+        jm = loc[links[c, 1]]
+        J[i, 2 * jk] += 1.0
+        J[i + 1, 2 * jk + 1] += 1.0
+        J[i, 2 * jm] -= 1.0
+        J[i + 1, 2 * jm + 1] -= 1.0
+        J[i, 2 * n_f + jk] += ell[c, 0] * pk[c, 0]
+        J[i + 1, 2 * n_f + jk] += ell[c, 0] * pk[c, 1]
+        J[i, 2 * n_f + jm] -= ell[c, 1] * pm[c, 0]
+        J[i + 1, 2 * n_f + jm] -= ell[c, 1] * pm[c, 1]
+    N = np.zeros((n, n))
+    for i in range(n):
+        for j in range(i, n):
+            acc = 0.0
+            for q in range(2 * n_f):
+                acc += J[i, q] * J[j, q]
+            for q in range(2 * n_f, 3 * n_f):
+                acc += w_th * J[i, q] * J[j, q]
+            N[i, j] = acc
+            N[j, i] = acc
+    dmax = 0.0
+    for i in range(n):
+        dmax = max(dmax, N[i, i])
+    Lc = np.zeros((n, n))
+    keep = np.ones(n, np.bool_)
+    for j in range(n):
+        dj = N[j, j]
+        for q in range(j):
+            dj -= Lc[j, q] * Lc[j, q]
+        if dj <= 1e-14 * dmax:
+            keep[j] = False
+            continue
+        Lc[j, j] = math.sqrt(dj)
+        for i in range(j + 1, n):
+            acc = N[i, j]
+            for q in range(j):
+                acc -= Lc[i, q] * Lc[j, q]
+            Lc[i, j] = acc / Lc[j, j]
+    y = np.zeros(n)
+    for i in range(n):
+        if not keep[i]:
+            continue
+        acc = b[a + i // 2, i % 2]
+        for q in range(i):
+            acc -= Lc[i, q] * y[q]
+        y[i] = acc / Lc[i, i]
+    x = np.zeros(n)
+    for i in range(n - 1, -1, -1):
+        if not keep[i]:
+            continue
+        acc = y[i]
+        for q in range(i + 1, n):
+            acc -= Lc[q, i] * x[q]
+        x[i] = acc / Lc[i, i]
+    for c in range(a, e):
+        lam[c, 0] = x[2 * (c - a)]
+        lam[c, 1] = x[2 * (c - a) + 1]
+        loc[links[c, 0]] = -1
+        loc[links[c, 1]] = -1
+
+
+@njit(cache=True)
+def _links_solve(links, ell, pk, pm, P, w_th, b, lam, tol, max_cg, starts, vY, vth, eps, max_direct=0):
     """(J M J^T) lam = b cluster by cluster (the matrix is block diagonal over the connected
     components of the link graph, so every cluster converges at its own pace and the cost
-    stays linear in the number of links). Returns the total number of CG iterations."""
+    stays linear in the number of links): clusters of at most ``max_direct`` links by the dense
+    factorisation :func:`_links_direct` (eps ignored), the others by PCG. Returns the total number
+    of CG iterations."""
     nl = links.shape[0]
     r = np.empty((nl, 2))
     z = np.empty((nl, 2))
     d = np.empty((nl, 2))
     Ad = np.empty((nl, 2))
+    loc = np.full(vY.shape[0], -1, np.int64) if max_direct > 0 else np.empty(0, np.int64)
     it = 0
     for q in range(starts.shape[0] - 1):
-        it += _links_pcg(links, ell, pk, pm, P, w_th, b, lam, tol, max_cg, vY, vth, r, z, d, Ad,
-                         starts[q], starts[q + 1], eps)
+        if starts[q + 1] - starts[q] <= max_direct:
+            _links_direct(links, ell, pk, pm, w_th, b, lam, starts[q], starts[q + 1], loc)
+        else:
+            it += _links_pcg(links, ell, pk, pm, P, w_th, b, lam, tol, max_cg, vY, vth, r, z, d, Ad,
+                             starts[q], starts[q + 1], eps)
     return it
 
 
@@ -409,7 +503,7 @@ def _project_links_newton(Y, theta, links, ell, L, w_th, tol, max_newton, max_cg
 
 
 @njit(cache=True)
-def _tangent_links(theta, links, ell, w_th, gY, gth, mu, rtol, max_cg, starts):
+def _tangent_links(theta, links, ell, w_th, gY, gth, mu, rtol, max_cg, starts, max_direct=0):
     """Project the gradient onto the tangent space of the link constraints (in place):
     g <- g - J^T mu with (J M J^T) mu = J M g, so that the step -M g satisfies J (M g) = 0 up to
     the CG residual (<= rtol max_c |(J M g)_c|). mu (the link multipliers) is the initial guess
@@ -427,7 +521,7 @@ def _tangent_links(theta, links, ell, w_th, gY, gth, mu, rtol, max_cg, starts):
         bmax = max(bmax, math.sqrt(b[c, 0] * b[c, 0] + b[c, 1] * b[c, 1]))
     vY = np.zeros((m, 2))
     vth = np.zeros(m)
-    it = _links_solve(links, ell, pk, pm, P, w_th, b, mu, rtol * bmax, max_cg, starts, vY, vth, 0.0)
+    it = _links_solve(links, ell, pk, pm, P, w_th, b, mu, rtol * bmax, max_cg, starts, vY, vth, 0.0, max_direct)
     # g -= J^T mu  (the update with M = identity on g: scale theta by 1 / w_th)
     _links_JT(links, ell, pk, pm, mu, vY, vth, 0, nl)
     for c in range(nl):
@@ -456,8 +550,9 @@ def link_clusters_reference(pairs: np.ndarray, n_fibers: int) -> np.ndarray:
 
 
 def tangent_projection_reference(theta, pairs, ell, w_th, gY, gth):
-    """Dense twin of :func:`_tangent_links`: g_T = g - J^T mu with mu the minimum-norm solution
-    of (J M J^T) mu = J M g (pseudo-inverse), J = dPsi/d(Y, theta)."""
+    """Dense twin of :func:`_tangent_links`: g_T = g - J^T mu with mu the minimum-norm
+    least-squares solution of M^(1/2) J^T mu = M^(1/2) g (SVD, so also exact on nearly singular
+    linkages), J = dPsi/d(Y, theta)."""
     m, nl = len(theta), len(pairs)
     J = np.zeros((2 * nl, 3 * m))
     for c, (k, f) in enumerate(pairs):
@@ -468,7 +563,8 @@ def tangent_projection_reference(theta, pairs, ell, w_th, gY, gth):
         J[2 * c:2 * c + 2, 2 * m + f] = -ell[c, 1] * np.array([-np.sin(theta[f]), np.cos(theta[f])])
     Mw = np.concatenate([np.ones(2 * m), np.full(m, w_th)])
     g = np.concatenate([np.asarray(gY, float).ravel(), np.asarray(gth, float)])
-    mu = np.linalg.pinv(J @ (Mw[:, None] * J.T), rcond=1e-12) @ (J @ (Mw * g))
+    sq = np.sqrt(Mw)
+    mu = np.linalg.lstsq(sq[:, None] * J.T, sq * g, rcond=1e-12)[0]
     gT = g - J.T @ mu
     return gT[:2 * m].reshape(m, 2), gT[2 * m:], mu.reshape(nl, 2)
 
@@ -598,6 +694,25 @@ def project_links_gs_reference(Y, theta, pairs, ell, L, w_th, tol, max_sweeps):
     return Y, theta
 
 
+@njit(cache=True)
+def _clusters_above(Y, theta, links, ell, L, starts, tol):
+    """The links of the clusters whose max |Psi| exceeds tol: (link indices, cluster starts)."""
+    idx = np.empty(links.shape[0], np.int64)
+    sub_starts = [0]
+    n = 0
+    for q in range(starts.shape[0] - 1):
+        w = 0.0
+        for c in range(starts[q], starts[q + 1]):
+            px, py = _link_error(Y, theta, links, ell, L, c)
+            w = max(w, math.sqrt(px * px + py * py))
+        if w > tol:
+            for c in range(starts[q], starts[q + 1]):
+                idx[n] = c
+                n += 1
+            sub_starts.append(n)
+    return idx[:n], np.array(sub_starts, np.int64)
+
+
 def constraint_violations(tissue: Tissue, params: Params | None = None) -> tuple[float, float]:
     """(max_ij (R_i+R_j-|X_i-X_j|)^+/(R_i+R_j), max_km |Psi_km|/L_f), cells paired by cell lists."""
     L_f = (params or Params()).L_f
@@ -622,7 +737,8 @@ def _violations(X, R, Y, theta, pairs, ell, L, params: Params, nl: NeighbourList
     return ov, le
 
 
-def _project(X, R, Y, theta, pairs, ell, L, params: Params, nl: NeighbourLists, starts, initial: bool = False):
+def _project(X, R, Y, theta, pairs, ell, L, params: Params, nl: NeighbourLists, starts, initial: bool = False,
+             per_cluster: bool = False):
     """Project (in place) onto the constraints, to solver_projection_tol_factor times the
     tolerances: links by Gauss-Seidel sweeps, then Newton-PCG if the sweeps stall (redundant
     link loops); cells by Gauss-Seidel sweeps, rebuilding the lists when cells moved too far.
@@ -634,9 +750,17 @@ def _project(X, R, Y, theta, pairs, ell, L, params: Params, nl: NeighbourLists, 
     if len(pairs):
         tol_l = f * params.link_tol * params.L_f
         le = _link_errors_max(Y, theta, pairs, ell, L)
+        trig = params.solver_projection_trigger * params.link_tol * params.L_f if per_cluster else 0.0
         if le > params.solver_projection_trigger * params.link_tol * params.L_f:
-            s, le = _project_links_gs(Y, theta, pairs, ell, L, w_th, tol_l, params.solver_gs_sweeps, starts)
+            s, le = _project_links_gs(Y, theta, pairs, ell, L, w_th, tol_l, params.solver_gs_sweeps, starts, trig)
             work += s
+        if per_cluster and le > trig:
+            # Newton-PCG on the clusters that Gauss-Seidel left above the trigger, only them
+            idx, sub_starts = _clusters_above(Y, theta, pairs, ell, L, starts, trig)
+            nn, cg, _ = _project_links_newton(Y, theta, pairs[idx], ell[idx], L, w_th, tol_l,
+                                              params.solver_projection_iter, params.solver_cg_max_iter, sub_starts)
+            work += nn + cg
+            le = _link_errors_max(Y, theta, pairs, ell, L)
         # Newton only when Gauss-Seidel stalls above the tolerance (or, for the start, the trigger):
         # on a nearly degenerate link loop it may move the fibres far
         if le > (params.solver_projection_trigger if initial else 1.0) * params.link_tol * params.L_f:

@@ -10,7 +10,8 @@ from numba import njit
 
 from ..params import Params
 from ..state import Tissue
-from .constraints import _link_clusters, _project, _tangent_links, _violations, constraint_violations
+from .constraints import (DIRECT_MAX_LINKS, _link_clusters, _link_error, _links_residual, _project, _tangent_links, _violations,
+                          constraint_violations)
 from .energy import _eval
 from .neighbour_lists import NeighbourLists, _rebuild, update_neighbour_lists
 from .stationarity import _residual
@@ -124,6 +125,27 @@ def directional_reference(X, Y, th, Xt, Yt, tht, gX, gY, gth, L):
 
     return float(np.sum(gX * minimal_image(Xt - X, L)) + np.sum(gY * minimal_image(Yt - Y, L))
                  + np.sum(gth * (tht - th)))
+
+
+@njit(cache=True)
+def _cluster_link_errors(Y, theta, links, ell, L, starts, out):
+    """out[q] = max |Psi_c| over the links c of cluster q (links grouped as by _link_clusters)."""
+    for q in range(starts.shape[0] - 1):
+        w = 0.0
+        for c in range(starts[q], starts[q + 1]):
+            px, py = _link_error(Y, theta, links, ell, L, c)
+            w = max(w, px * px + py * py)
+        out[q] = math.sqrt(w)
+
+
+def _fibre_clusters(pairs: np.ndarray, starts: np.ndarray, m: int) -> np.ndarray:
+    """Cluster index of every fibre (-1 for a fibre without links)."""
+    fc = np.full(m, -1, np.int64)
+    if len(pairs):
+        q = np.repeat(np.arange(len(starts) - 1), np.diff(starts))
+        fc[pairs[:, 0]] = q
+        fc[pairs[:, 1]] = q
+    return fc
 
 
 def _finite(*arrays) -> bool:
@@ -295,6 +317,12 @@ class _Ctx:
     rho_cur: float | None = None
     best_is_current: bool = True
     scale_out: float = 1.0
+    cluster_damps: int = 0
+    per_cluster: bool = False
+    max_direct: int = 0
+    merit_mu: np.ndarray | None = None
+    psi_cur: np.ndarray | None = None
+    psi_t: np.ndarray | None = None
 
 
 def _try(c: _Ctx, dX, dY, dth, tau, tau_th):
@@ -306,7 +334,7 @@ def _try(c: _Ctx, dX, dY, dth, tau, tau_th):
     finite = _trial_step(c.X, c.Y, c.th, dX, dY, dth, tau, tau_th, p.solver_max_step, 0.5 * p.L_f, Xt, Yt, tht)
     if not finite:
         raise RelaxError(f"relax: positions became non-finite at iteration {c.iterations} (step {tau:.3g})")
-    w_, ov_t, le_t = _project(Xt, c.R, Yt, tht, c.pairs, c.ell, c.L, p, c.nl, c.starts)
+    w_, ov_t, le_t = _project(Xt, c.R, Yt, tht, c.pairs, c.ell, c.L, p, c.nl, c.starts, per_cluster=c.per_cluster)
     c.work += w_
     out_t, gXt, gYt, gtht = _eval(Xt, c.R, Yt, tht, c.Wk, c.pairs, c.L, p, c.nl, True, p.solver_kink_smoothing)
     Et = float(out_t[4])
@@ -315,7 +343,16 @@ def _try(c: _Ctx, dX, dY, dth, tau, tau_th):
                          f"(W = {Et}, step {tau:.3g})")
     # Armijo with the true directional derivative grad W_delta . (z' - z)
     slope = _directional(c.X, c.Y, c.th, Xt, Yt, tht, c.gX, c.gY, c.gth, c.L)
-    ok = Et < c.E and Et <= c.E + p.solver_armijo * min(slope, 0.0) and ov_t <= c.ov_ok and le_t <= c.le_ok
+    if c.merit_mu is not None:
+        # the Lagrangian merit W_delta - mu.Psi (mu the multipliers of the current iterate): a link
+        # error left within the target is worth mu.Psi of energy, which a projection back onto Psi = 0
+        # must not be charged for
+        _links_residual(Yt, tht, c.pairs, c.ell, c.L, c.psi_t)
+        dpsi = float(np.sum(c.merit_mu * (c.psi_t - c.psi_cur)))
+        Mt, Mc, sl = Et - dpsi, c.E, slope - dpsi
+        ok = Mt < Mc and Mt <= Mc + p.solver_armijo * min(sl, 0.0) and ov_t <= c.ov_ok and le_t <= c.le_ok
+    else:
+        ok = Et < c.E and Et <= c.E + p.solver_armijo * min(slope, 0.0) and ov_t <= c.ov_ok and le_t <= c.le_ok
     return ok, (Xt, Yt, tht, out_t, gXt, gYt, gtht, ov_t, le_t, Et, slope)
 
 
@@ -414,13 +451,29 @@ def _loop_lbfgs(c: _Ctx) -> None:
     (the residual of :mod:`.stationarity`): direction d = -H r by the two-loop recursion over the
     last solver_lbfgs_memory pairs (s = z_{k+1} - z_k after projection, y = r_{k+1} - r_k), kept
     only when s.y > 0, initial matrix H0 = gamma M with gamma = s.y / y.M y (first step: the
-    warm-started projected-gradient step tau). Trial z' = P(z + alpha d) with alpha = 1, 1/2, ...,
-    every displacement capped at solver_max_step, accepted by the same Armijo and feasibility test
-    as the reference method; a line search that fails within 8 halvings restarts once from the
-    scaled gradient (memory cleared). Stops
-    when the relative residual <= solver_residual_rtol, when no step lowers W_delta, or after
-    solver_max_iter iterations. The memory is kept in ``nl`` as the warm start of the next relax
-    (same numbers of agents)."""
+    warm-started projected-gradient step tau). Trial z' = P(z + alpha D d) with alpha = 1, 1/2, ...,
+    every displacement capped at solver_max_step; a line search that fails within 8 halvings
+    restarts once from the scaled gradient (memory cleared). Stops when the relative residual <=
+    solver_residual_rtol, when no step lowers the merit, or after solver_max_iter iterations. The
+    memory is kept in ``nl`` as the warm start of the next relax (same numbers of agents).
+
+    Three things make it converge on the linked networks of a reconstruction, where the plain
+    method stalled (docs/performance.md, issue 12):
+
+    * **exact link multipliers**: the tangent projections (of the gradient, in the residual, and of
+      the direction) solve (J M J^T) mu = J M g by a dense factorisation for every link cluster of at
+      most ``DIRECT_MAX_LINKS`` links (:func:`~.constraints._links_direct`), CG only for larger
+      ones. Nearly singular linkages (flattened loops, sigma_min(J) ~ 1e-6) need multipliers of
+      1e4-1e5; CG on the normal equations stops there with an error of order 1 in the reduced
+      gradient, which the minimiser then chases and the residual reports;
+    * **per-cluster step control** D: the link constraints are separable by cluster, so a trial whose
+      projection leaves some clusters above the target shortens the step of those clusters only
+      (factor 1/4, down to 0; growing back x2 after each accepted step), not the whole step; the
+      projection sweeps (and, where they stall, Newton-projects) only the clusters above the trigger;
+    * **Lagrangian merit** W_delta - mu.Psi in the Armijo test (mu of the current iterate): a link
+      error left within the target is worth mu.Psi of energy, and a projection back to Psi = 0 is
+      not charged for it.
+    """
     p = c.params
     n, m = len(c.X), len(c.Y)
     key = (n, m)
@@ -432,6 +485,16 @@ def _loop_lbfgs(c: _Ctx) -> None:
     s_prev = None
     L = c.L
     mu_d = np.zeros((len(c.pairs), 2))
+    linked = len(c.pairs) > 0
+    if linked:
+        c.per_cluster = True
+        c.max_direct = DIRECT_MAX_LINKS
+        fc = _fibre_clusters(c.pairs, c.starts, m)
+        fc0 = np.maximum(fc, 0)
+        cf = np.ones(len(c.starts) - 1)  # per-cluster step factors
+        cerr = np.empty(len(c.starts) - 1)
+        c.psi_cur = np.zeros((len(c.pairs), 2))
+        c.psi_t = np.zeros((len(c.pairs), 2))
     while c.iterations < p.solver_max_iter:
         c.iterations += 1
         rho, rX, gTY, gTth = _stationary(c)
@@ -439,6 +502,9 @@ def _loop_lbfgs(c: _Ctx) -> None:
             c.converged = True
             break
         r = np.concatenate([rX.ravel(), gTY.ravel(), gTth])
+        if linked:  # the merit's multipliers and link errors at the current iterate
+            c.merit_mu = c.mu.copy()
+            _links_residual(c.Y, c.th, c.pairs, c.ell, c.L, c.psi_cur)
         if r_prev is not None:
             y = r - r_prev
             sy = float(s_prev @ y)
@@ -456,26 +522,41 @@ def _loop_lbfgs(c: _Ctx) -> None:
             dX = d[:2 * n].reshape(n, 2)
             dY = d[2 * n:2 * n + 2 * m].reshape(m, 2)
             dth = d[2 * n + 2 * m:]
-            if len(c.pairs):  # keep the step in the tangent space of the links: d <- M P_T M^-1 d
+            if linked:  # keep the step in the tangent space of the links: d <- M P_T M^-1 d
                 dth /= w_th
                 c.cg_total += _tangent_links(c.th, c.pairs, c.ell, w_th, dY, dth, mu_d, p.solver_cg_rtol,
-                                             p.solver_cg_max_iter, c.starts)
+                                             p.solver_cg_max_iter, c.starts, c.max_direct)
                 dth *= w_th
             alpha = 1.0
             # the quasi-Newton step gets 8 halvings, then the scaled gradient takes over (attempt 1)
             alpha_min = p.solver_min_step_factor if (attempt == 1 or not hist) else 2.0**-8
             while alpha >= alpha_min:
-                ok, trial = _try(c, dX, dY, dth, alpha, alpha)
+                if linked:
+                    fs = np.where(fc >= 0, cf[fc0], 1.0)  # uniform per cluster: D d stays tangent
+                    ok, trial = _try(c, dX, dY * fs[:, None], dth * fs, alpha, alpha)
+                else:
+                    ok, trial = _try(c, dX, dY, dth, alpha, alpha)
                 if ok:
                     accepted = True
                     break
                 c.backtracks += 1
+                if linked and trial[8] > c.le_ok:
+                    # shorten the step of the clusters whose projection missed the target only
+                    _cluster_link_errors(trial[1], trial[2], c.pairs, c.ell, c.L, c.starts, cerr)
+                    bad = cerr > c.le_ok * p.L_f
+                    if bad.any() and np.any(cf[bad] > 0.0):
+                        cf[bad] *= 0.25
+                        cf[cf < 1e-3] = 0.0
+                        c.cluster_damps += 1
+                        continue
                 alpha *= 0.5
             if accepted or not hist:
                 break
         if not accepted:
-            c.converged = True  # no step length lowers the energy: stationary at step resolution
+            c.converged = True  # no step length lowers the merit: stationary at step resolution
             break
+        if linked:
+            cf = np.minimum(1.0, np.maximum(2.0 * cf, 1e-3))
         Xt, Yt, tht = trial[0], trial[1], trial[2]
         sX = Xt - c.X
         sY = Yt - c.Y

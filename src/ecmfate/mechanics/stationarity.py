@@ -17,7 +17,9 @@ below overlap_tol.
 :func:`_residual` (the minimiser's cheap version) takes grad W_delta itself as the subgradient
 (for |g - d| < delta its term carries the fraction alpha = (g - d + delta)/(2 delta) of the inside
 gradient, so it lies in the set above), removes its link component by the tangent projection
-(PCG, least squares in the metric M) and its contact component by non-negative least squares
+(least squares in the metric M: a dense factorisation per link cluster of at most
+DIRECT_MAX_LINKS links, PCG for larger ones; PCG on the normal equations of a nearly singular
+linkage, with multipliers of 1e4 and more, stops with an error of order 1 in the reduced gradient) and its contact component by non-negative least squares
 (projected Gauss-Seidel over the touching pairs). It is therefore an upper bound on rho; the twin
 :func:`stationarity_reference` solves the whole bounded least-squares problem densely
 (scipy ``lsq_linear``) and is the lower, exact value.
@@ -32,7 +34,7 @@ from numba import njit
 
 from ..params import Params
 from ..state import Tissue, minimal_image
-from .constraints import _link_clusters, _tangent_links
+from .constraints import DIRECT_MAX_LINKS, _link_clusters, _tangent_links
 from .energy import _eval, _factors, energy_and_gradient_reference
 from .neighbour_lists import NeighbourLists, update_neighbour_lists
 from .strength import cell_fiber_strength_reference
@@ -94,7 +96,8 @@ def _contact_nnls(X, R, cc, L, gX, gap_tol, sweeps, rX):
     return n_act
 
 
-def _residual(X, R, Y, th, gX, gY, gth, pairs, ell, starts, L, params: Params, nl: NeighbourLists, mu):
+def _residual(X, R, Y, th, gX, gY, gth, pairs, ell, starts, L, params: Params, nl: NeighbourLists, mu,
+              max_direct: int = DIRECT_MAX_LINKS):
     """Cheap relative KKT residual at z from g = grad W_delta(z) (see the module docstring).
     Returns (rho, rX, gTY, gTth): the residual and the reduced gradient (contact and link
     components removed). ``mu`` (link multipliers) is the warm start and is updated in place.
@@ -103,7 +106,8 @@ def _residual(X, R, Y, th, gX, gY, gth, pairs, ell, starts, L, params: Params, n
     gn2 = float(np.sum(gX * gX) + np.sum(gY * gY) + w * np.sum(gth * gth))
     if len(pairs):
         gTY, gTth = gY.copy(), gth.copy()
-        _tangent_links(th, pairs, ell, w, gTY, gTth, mu, params.solver_cg_rtol, params.solver_cg_max_iter, starts)
+        _tangent_links(th, pairs, ell, w, gTY, gTth, mu, params.solver_cg_rtol, params.solver_cg_max_iter, starts,
+                       max_direct)
     else:
         gTY, gTth = gY, gth
     rX = np.empty_like(gX)
