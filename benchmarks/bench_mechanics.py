@@ -27,12 +27,16 @@ import statistics
 import time
 from pathlib import Path
 
-import numpy as np
+os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):  # one core: NumPy's BLAS too
+    os.environ.setdefault(_v, "1")
 
-from ecmfate import mechanics as M
-from ecmfate.neighbours import crossing_pairs, pairs_within
-from ecmfate.params import Params
-from ecmfate.state import Tissue, wrap_positions
+import numpy as np  # noqa: E402
+
+from ecmfate import mechanics as M  # noqa: E402
+from ecmfate.neighbours import crossing_pairs, pairs_within  # noqa: E402
+from ecmfate.params import Params  # noqa: E402
+from ecmfate.state import Tissue, wrap_positions  # noqa: E402
 
 
 def paper_state(params: Params, scale: int, seed: int = 0) -> Tissue:
@@ -72,11 +76,28 @@ def tiled(t: Tissue, k: int) -> Tissue:
     L = k * L1
     offs = [np.array([i * L1, j * L1]) - (L - L1) / 2 for i in range(k) for j in range(k)]
     c = len(offs)
-    return Tissue(box_length=L, X=wrap_positions(np.concatenate([t.X + o for o in offs]), L),
-                  R=np.tile(t.R, c), eta=np.tile(t.eta, c),
-                  Y=wrap_positions(np.concatenate([t.Y + o for o in offs]), L), theta=np.tile(t.theta, c),
-                  is_new=np.tile(t.is_new, c), W_cell=np.tile(t.W_cell, c),
-                  pairs=np.concatenate([t.pairs + q * t.n_fibers for q in range(c)]), ell=np.tile(t.ell, (c, 1)))
+    # a link across the 1x box boundary joins fibre k of copy (i, j) to its partner in the
+    # neighbouring copy (i + n_x, j + n_y), n = the partner's image shift in the 1x box
+    d = t.Y[t.pairs[:, 0]] - t.Y[t.pairs[:, 1]]
+    n = np.rint(d / L1).astype(np.int64)
+    pairs = []
+    for i in range(k):
+        for j in range(k):
+            q = i * k + j
+            q2 = ((i + n[:, 0]) % k) * k + (j + n[:, 1]) % k
+            pairs.append(np.stack([t.pairs[:, 0] + q * t.n_fibers, t.pairs[:, 1] + q2 * t.n_fibers], 1))
+    pairs = np.concatenate(pairs)
+    ell = np.tile(t.ell, (c, 1))
+    swap = pairs[:, 0] > pairs[:, 1]  # keep k < m
+    pairs[swap] = pairs[swap][:, ::-1]
+    ell[swap] = ell[swap][:, ::-1]
+    out = Tissue(box_length=L, X=wrap_positions(np.concatenate([t.X + o for o in offs]), L),
+                 R=np.tile(t.R, c), eta=np.tile(t.eta, c),
+                 Y=wrap_positions(np.concatenate([t.Y + o for o in offs]), L), theta=np.tile(t.theta, c),
+                 is_new=np.tile(t.is_new, c), W_cell=np.tile(t.W_cell, c), pairs=pairs, ell=ell)
+    if t.n_links:  # the copies satisfy the links exactly as well as the 1x state does
+        assert np.isclose(out.link_errors().max(), t.link_errors().max(), rtol=1e-6, atol=1e-9)
+    return out
 
 
 def best_time(fn, repeat: int, number: int) -> float:

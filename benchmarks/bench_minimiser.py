@@ -31,6 +31,8 @@ import time
 from pathlib import Path
 
 os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):  # one core: NumPy's BLAS too
+    os.environ.setdefault(_v, "1")
 
 import numpy as np  # noqa: E402
 
@@ -168,32 +170,43 @@ def bench_steps(p: Params, states: dict, refs: int, steps: int = 10) -> list[str
 
 
 def bench_scale16(p: Params, methods) -> list[str]:
+    """Growth steps on the 1x state of bench_mechanics and on its 4 x 4 tiled copy (the same local
+    structure at 16x the area: both follow nearly the same path, so the iteration counts match and the
+    ratio measures the cost scaling) and on a fresh random 16x state. The iteration counts of
+    successive steps vary by 50x (a few steps need hundreds), so the table gives the total over the
+    steps (first 2 left out) and the time per iteration as well as the median."""
     sys.path.insert(0, str(Path(__file__).parent))
     from bench_mechanics import paper_state, tiled
 
-    lines = ["| minimiser | state | 1x ms per growth step (median) | 16x ms | 16x / 1x |", "|---|---|---|---|---|"]
+    lines = ["| minimiser | state | steps | 1x: ms per step (median / mean), iterations "
+             "| 16x: ms per step (median / mean), iterations | 16x / 1x: total time | per iteration |",
+             "|---|---|---|---|---|---|---|"]
     base = paper_state(p, 1)
     prep = p.replace(**CONFIGS[3][1], solver_max_iter=5000)
     base = mechanics.relax(base, prep)[0]
     big_r = mechanics.relax(paper_state(p, 16), prep)[0]
     for label, over in methods:
         q = p.replace(**over)
-        row = {}
-        for kind, t16 in (("tiled", tiled(base, 4)), ("fresh random", big_r)):
-            for scale, t in ((1, base), (16, t16)):
-                if (scale, "x") in row and scale == 1:
-                    continue
-                nl, cur, ts = None, t, []
-                for _ in range(8):
-                    g = cur.copy()
-                    g.R = np.cbrt(g.R**3 + 7e-4)
-                    t0 = time.perf_counter()
-                    cur, info = mechanics.relax(g, q, nl)
-                    ts.append(time.perf_counter() - t0)
-                    nl = info.neighbour_lists
-                row[(scale, kind)] = statistics.median(ts[2:])
-            lines.append(f"| {label} | {kind} | {1e3 * row[(1, kind)]:.2f} | {1e3 * row[(16, kind)]:.1f} | "
-                         f"{row[(16, kind)] / row[(1, kind)]:.1f} |")
+        runs = {}
+        for name, t in (("1x", base), ("tiled", tiled(base, 4)), ("fresh random", big_r)):
+            nl, cur, ts, its = None, t, [], []
+            for _ in range(10):
+                g = cur.copy()
+                g.R = np.cbrt(g.R**3 + 7e-4)
+                t0 = time.perf_counter()
+                cur, info = mechanics.relax(g, q, nl)
+                ts.append(time.perf_counter() - t0)
+                its.append(info.iterations)
+                nl = info.neighbour_lists
+            runs[name] = (ts[2:], its[2:])
+        t1, i1 = runs["1x"]
+        for name in ("tiled", "fresh random"):
+            t16, i16 = runs[name]
+            med1, mean1 = 1e3 * statistics.median(t1), 1e3 * statistics.mean(t1)
+            med16, mean16 = 1e3 * statistics.median(t16), 1e3 * statistics.mean(t16)
+            per_it = (sum(t16) / sum(i16)) / (sum(t1) / sum(i1))
+            lines.append(f"| {label} | {name} | {len(t1)} | {med1:.1f} / {mean1:.1f}, {sum(i1)} | "
+                         f"{med16:.0f} / {mean16:.0f}, {sum(i16)} | {sum(t16) / sum(t1):.1f} | {per_it:.1f} |")
             print(lines[-1], flush=True)
     return lines
 

@@ -21,6 +21,8 @@ import time
 from pathlib import Path
 
 os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):  # one core: NumPy's BLAS too
+    os.environ.setdefault(_v, "1")
 
 from ecmfate import events, fields, io, mechanics, protocols, quantifiers, signals  # noqa: E402
 from ecmfate.params import Params  # noqa: E402

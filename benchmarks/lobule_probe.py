@@ -20,6 +20,8 @@ import time
 from pathlib import Path
 
 os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):  # one core: NumPy's BLAS too
+    os.environ.setdefault(_v, "1")
 
 import yaml  # noqa: E402
 
@@ -44,6 +46,8 @@ PROBES = [  # (label, overrides)
     ("1.5x the fibres", {"n_fibers": 2400}),
     ("cells seeded at t = 0, ordered sums", {"homeostasis_start": "seeded", "pair_count": "ordered"}),
     ("homeostasis 150 t_ref", {"t_homeostasis": 150.0}),
+    ("converged minimiser (L-BFGS, residual 0.01)", {"solver_method": "lbfgs"}),
+    ("converged minimiser, no population cap", {"solver_method": "lbfgs", "cell_population_cap": "never"}),
 ]
 
 

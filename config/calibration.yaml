@@ -23,7 +23,7 @@
 calibration:
   seeds: [1, 2, 3]
   screen: true          # true: every variant runs seeds[0] only, except the `confirm` variants
-  confirm: [baseline, no_cap, smooth_4, smooth_8, smooth_4_N19]   # the screen's best (see docs/model.md §6.5)
+  confirm: [baseline, no_cap, smooth_4, smooth_8, smooth_4_N19, lbfgs]   # the screen's best (docs/model.md §6.5), and lbfgs
   region: wound         # region of the quantifiers in the summary (wound | domain)
   base: {}              # overrides shared by every variant
 
@@ -75,8 +75,11 @@ calibration:
     seeded:   {set: {homeostasis_start: seeded}, note: "N_a cells present from t = 0 and growing"}
     # --- the minimiser's convergence
     energy_rtol_1e5: {set: {solver_energy_rtol: 1.0e-5}, note: "energy-stall test 10x tighter"}
-    # (an L-BFGS variant to a KKT residual of 1e-3 is not in the study: one reconstruction takes > 8 min
-    #  with it, docs/performance.md; the 10x tighter energy test above is the affordable check)
+    # the converged minimiser (issue 12): L-BFGS to a relative KKT residual <= 0.01 at every step
+    # (the default stops on the energy decrease at a residual of ~0.1-0.5; docs/performance.md)
+    lbfgs:    {set: {solver_method: lbfgs}, note: "L-BFGS to a KKT residual of 0.01 at every step"}
+    lbfgs_no_cap: {set: {solver_method: lbfgs, cell_population_cap: never},
+                   note: "no_cap with L-BFGS to a KKT residual of 0.01"}
     # --- mechanics
     c1_1:     {set: {c1: 1.0}, note: "soft alignment of linked fibres"}
     c1_20:    {set: {c1: 20.0}, note: "stiff alignment of linked fibres"}

@@ -859,3 +859,25 @@ def test_gauss_seidel_trigger_leaves_clusters_within_it_untouched(params):
     M._project_links_gs(Ya, tha, pairs, ell, t.box_length, params.solver_theta_factor, 1e-9, 200, starts)
     M._project_links_gs(Yb, thb, pairs, ell, t.box_length, params.solver_theta_factor, 1e-9, 200, starts, 0.0)
     assert np.array_equal(Ya, Yb) and np.array_equal(tha, thb)
+
+
+def test_two_loop_kernel_matches_reference():
+    """The numba L-BFGS two-loop recursion over ring buffers equals the list-based NumPy twin,
+    also after the ring has wrapped around."""
+    from ecmfate.mechanics.minimiser import _History, two_loop_reference
+
+    rng = np.random.default_rng(8)
+    n, mem = 37, 4
+    Mw = rng.uniform(0.5, 9.0, n)
+    h, pairs = _History(mem, n), []
+    for _ in range(7):
+        s = rng.normal(size=n)
+        y = s * rng.uniform(0.5, 2.0, n) + 0.1 * rng.normal(size=n)
+        rh = 1.0 / float(s @ y)
+        h.append(s, y, rh)
+        pairs = (pairs + [(s, y, rh)])[-mem:]
+        r = rng.normal(size=n)
+        np.testing.assert_allclose(h.direction(r, 0.7, Mw), two_loop_reference(r, pairs, 0.7, Mw),
+                                   rtol=1e-12, atol=1e-12)
+    h.clear()
+    np.testing.assert_allclose(h.direction(r, 0.7, Mw), 0.7 * Mw * r, rtol=1e-15)

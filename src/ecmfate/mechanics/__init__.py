@@ -46,15 +46,15 @@ Package layout (one file per concern): :mod:`.neighbour_lists` (Verlet lists sha
 from __future__ import annotations
 
 from .constraints import (  # noqa: F401
+                          DIRECT_MAX_LINKS,
                           _cell_overlaps,
+                          _clusters_above,
                           _link_clusters,
                           _link_error,
                           _link_errors_max,
+                          _links_direct,
                           _links_geometry,
                           _links_JM,
-                          DIRECT_MAX_LINKS,
-                          _clusters_above,
-                          _links_direct,
                           _links_JT,
                           _links_pcg,
                           _links_residual,

@@ -331,55 +331,61 @@ DIRECT_MAX_LINKS = 64
 
 
 @njit(cache=True)
-def _links_direct(links, ell, pk, pm, w_th, b, lam, a, e, loc):
+def _links_direct(links, ell, pk, pm, w_th, b, lam, a, e, N, Lc, y, x, keep):
     """(J M J^T) lam = b for the links a..e-1 of one cluster by a dense Cholesky factorisation of
     J M J^T (2 n_links square), pivots below 1e-14 of the largest diagonal entry dropped (their
     lam component set to 0: a redundant link loop, where the system is singular but consistent).
-    Exact to rounding also on nearly singular linkages, where CG on the normal equations stops
-    with a large error in J^T lam. ``loc`` is an int work array of -1 (one entry per fibre),
-    restored on return."""
-    n_f = 0
-    for c in range(a, e):
-        for kk in (links[c, 0], links[c, 1]):
-            if loc[kk] < 0:
-                loc[kk] = n_f
-                n_f += 1
+    Accurate to rounding (~ eps cond(J M J^T)) also on nearly singular linkages, where CG on the
+    normal equations stops with a large error in J^T lam. The 2 x 2 block of links c, c' is
+    sum over their shared fibres f of s_c s_c' (I + w_th l_cf l_c'f p_f p_f^T) (s = +1 on the
+    first fibre of a link, -1 on the second; p_f = omega_perp(theta_f)). N, Lc, y, x, keep are
+    work arrays of at least 2 n_links rows."""
     n = 2 * (e - a)
-    # J (n x 3 n_f) in the local numbering: columns Y (2 per fibre) then theta
-    J = np.zeros((n, 3 * n_f))
-    for c in range(a, e):
-        i = 2 * (c - a)
-        jk = loc[links[c, 0]]
-        jm = loc[links[c, 1]]
-        J[i, 2 * jk] += 1.0
-        J[i + 1, 2 * jk + 1] += 1.0
-        J[i, 2 * jm] -= 1.0
-        J[i + 1, 2 * jm + 1] -= 1.0
-        J[i, 2 * n_f + jk] += ell[c, 0] * pk[c, 0]
-        J[i + 1, 2 * n_f + jk] += ell[c, 0] * pk[c, 1]
-        J[i, 2 * n_f + jm] -= ell[c, 1] * pm[c, 0]
-        J[i + 1, 2 * n_f + jm] -= ell[c, 1] * pm[c, 1]
-    N = np.zeros((n, n))
-    for i in range(n):
-        for j in range(i, n):
-            acc = 0.0
-            for q in range(2 * n_f):
-                acc += J[i, q] * J[j, q]
-            for q in range(2 * n_f, 3 * n_f):
-                acc += w_th * J[i, q] * J[j, q]
-            N[i, j] = acc
-            N[j, i] = acc
+    for ci in range(a, e):
+        ii = 2 * (ci - a)
+        for cj in range(ci, e):
+            jj = 2 * (cj - a)
+            b11 = 0.0
+            b12 = 0.0
+            b21 = 0.0
+            b22 = 0.0
+            for u in range(2):
+                fi = links[ci, u]
+                si = 1.0 if u == 0 else -1.0
+                li = ell[ci, u]
+                for v in range(2):
+                    if links[cj, v] != fi:
+                        continue
+                    sj = 1.0 if v == 0 else -1.0
+                    lj = ell[cj, v]
+                    px = pk[ci, 0] if u == 0 else pm[ci, 0]
+                    py = pk[ci, 1] if u == 0 else pm[ci, 1]
+                    f = si * sj
+                    t = f * w_th * li * lj
+                    b11 += f + t * px * px
+                    b12 += t * px * py
+                    b21 += t * py * px
+                    b22 += f + t * py * py
+            N[ii, jj] = b11
+            N[ii, jj + 1] = b12
+            N[ii + 1, jj] = b21
+            N[ii + 1, jj + 1] = b22
+            N[jj, ii] = b11
+            N[jj + 1, ii] = b12
+            N[jj, ii + 1] = b21
+            N[jj + 1, ii + 1] = b22
     dmax = 0.0
     for i in range(n):
         dmax = max(dmax, N[i, i])
-    Lc = np.zeros((n, n))
-    keep = np.ones(n, np.bool_)
     for j in range(n):
+        keep[j] = True
         dj = N[j, j]
         for q in range(j):
             dj -= Lc[j, q] * Lc[j, q]
         if dj <= 1e-14 * dmax:
             keep[j] = False
+            for i in range(j, n):
+                Lc[i, j] = 0.0
             continue
         Lc[j, j] = math.sqrt(dj)
         for i in range(j + 1, n):
@@ -387,16 +393,16 @@ def _links_direct(links, ell, pk, pm, w_th, b, lam, a, e, loc):
             for q in range(j):
                 acc -= Lc[i, q] * Lc[j, q]
             Lc[i, j] = acc / Lc[j, j]
-    y = np.zeros(n)
     for i in range(n):
+        y[i] = 0.0
         if not keep[i]:
             continue
         acc = b[a + i // 2, i % 2]
         for q in range(i):
             acc -= Lc[i, q] * y[q]
         y[i] = acc / Lc[i, i]
-    x = np.zeros(n)
     for i in range(n - 1, -1, -1):
+        x[i] = 0.0
         if not keep[i]:
             continue
         acc = y[i]
@@ -406,8 +412,6 @@ def _links_direct(links, ell, pk, pm, w_th, b, lam, a, e, loc):
     for c in range(a, e):
         lam[c, 0] = x[2 * (c - a)]
         lam[c, 1] = x[2 * (c - a) + 1]
-        loc[links[c, 0]] = -1
-        loc[links[c, 1]] = -1
 
 
 @njit(cache=True)
@@ -422,11 +426,25 @@ def _links_solve(links, ell, pk, pm, P, w_th, b, lam, tol, max_cg, starts, vY, v
     z = np.empty((nl, 2))
     d = np.empty((nl, 2))
     Ad = np.empty((nl, 2))
-    loc = np.full(vY.shape[0], -1, np.int64) if max_direct > 0 else np.empty(0, np.int64)
+    lmax = 0  # the largest cluster solved directly: size of the work arrays
+    for q in range(starts.shape[0] - 1):
+        sz = starts[q + 1] - starts[q]
+        if 1 < sz <= max_direct and sz > lmax:
+            lmax = sz
+    N = np.empty((2 * lmax, 2 * lmax))
+    Lc = np.empty((2 * lmax, 2 * lmax))
+    y = np.empty(2 * lmax)
+    x = np.empty(2 * lmax)
+    keep = np.empty(2 * lmax, np.bool_)
     it = 0
     for q in range(starts.shape[0] - 1):
-        if starts[q + 1] - starts[q] <= max_direct:
-            _links_direct(links, ell, pk, pm, w_th, b, lam, starts[q], starts[q + 1], loc)
+        a0 = starts[q]
+        sz = starts[q + 1] - a0
+        if sz == 1 and max_direct > 0:  # one link: the 2 x 2 block is the whole matrix, P its inverse
+            lam[a0, 0] = P[a0, 0] * b[a0, 0] + P[a0, 1] * b[a0, 1]
+            lam[a0, 1] = P[a0, 1] * b[a0, 0] + P[a0, 2] * b[a0, 1]
+        elif sz <= max_direct:
+            _links_direct(links, ell, pk, pm, w_th, b, lam, a0, starts[q + 1], N, Lc, y, x, keep)
         else:
             it += _links_pcg(links, ell, pk, pm, P, w_th, b, lam, tol, max_cg, vY, vth, r, z, d, Ad,
                              starts[q], starts[q + 1], eps)

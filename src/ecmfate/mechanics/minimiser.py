@@ -10,8 +10,16 @@ from numba import njit
 
 from ..params import Params
 from ..state import Tissue
-from .constraints import (DIRECT_MAX_LINKS, _link_clusters, _link_error, _links_residual, _project, _tangent_links, _violations,
-                          constraint_violations)
+from .constraints import (
+    DIRECT_MAX_LINKS,
+    _link_clusters,
+    _link_error,
+    _links_residual,
+    _project,
+    _tangent_links,
+    _violations,
+    constraint_violations,
+)
 from .energy import _eval
 from .neighbour_lists import NeighbourLists, _rebuild, update_neighbour_lists
 from .stationarity import _residual
@@ -479,7 +487,10 @@ def _loop_lbfgs(c: _Ctx) -> None:
     key = (n, m)
     w_th = p.solver_theta_factor
     Mw = np.concatenate([np.ones(2 * n + 2 * m), np.full(m, w_th)])
-    hist = list(c.nl.solver_history[1]) if c.nl.solver_history[0] == key else []
+    nvar = 2 * n + 3 * m
+    hist = c.nl.solver_history[1] if c.nl.solver_history[0] == key else None
+    if not isinstance(hist, _History) or not hist.fits(p.solver_lbfgs_memory, nvar):
+        hist = _History(p.solver_lbfgs_memory, nvar)
     gamma = c.nl.solver_gamma if c.nl.solver_history[0] == key and c.nl.solver_gamma > 0 else p.solver_step * c.scale
     r_prev = None
     s_prev = None
@@ -509,15 +520,13 @@ def _loop_lbfgs(c: _Ctx) -> None:
             y = r - r_prev
             sy = float(s_prev @ y)
             if sy > 1e-12 * math.sqrt(float(s_prev @ s_prev) * float(y @ y)):
-                hist.append((s_prev, y, 1.0 / sy))
-                if len(hist) > p.solver_lbfgs_memory:
-                    hist.pop(0)
+                hist.append(s_prev, y, 1.0 / sy)
                 gamma = sy / float(y @ (Mw * y))
         accepted = False
         for attempt in range(2):
-            d = _two_loop(r, hist, gamma, Mw)
+            d = hist.direction(r, gamma, Mw)
             if attempt == 1 or float(r @ d) <= 0.0:
-                hist = []
+                hist.clear()
                 d = (p.solver_step * c.scale) * Mw * r
             dX = d[:2 * n].reshape(n, 2)
             dY = d[2 * n:2 * n + 2 * m].reshape(m, 2)
@@ -529,7 +538,7 @@ def _loop_lbfgs(c: _Ctx) -> None:
                 dth *= w_th
             alpha = 1.0
             # the quasi-Newton step gets 8 halvings, then the scaled gradient takes over (attempt 1)
-            alpha_min = p.solver_min_step_factor if (attempt == 1 or not hist) else 2.0**-8
+            alpha_min = p.solver_min_step_factor if (attempt == 1 or not hist.count) else 2.0**-8
             while alpha >= alpha_min:
                 if linked:
                     fs = np.where(fc >= 0, cf[fc0], 1.0)  # uniform per cluster: D d stays tangent
@@ -550,7 +559,7 @@ def _loop_lbfgs(c: _Ctx) -> None:
                         c.cluster_damps += 1
                         continue
                 alpha *= 0.5
-            if accepted or not hist:
+            if accepted or not hist.count:
                 break
         if not accepted:
             c.converged = True  # no step length lowers the merit: stationary at step resolution
@@ -572,7 +581,7 @@ def _loop_lbfgs(c: _Ctx) -> None:
     c.E_best = Ex
     c.best_is_current = True
     c.rho_best = c.rho_cur
-    c.nl.solver_history = (key, tuple(hist))
+    c.nl.solver_history = (key, hist)
     c.nl.solver_gamma = gamma
     c.scale_out = c.scale
 
@@ -582,9 +591,40 @@ def _exact(c: _Ctx) -> float:
     return float(out[0] + out[1] + out[2])
 
 
-def _two_loop(r, hist, gamma, Mw):
-    """d = H r by the L-BFGS two-loop recursion with H0 = gamma M (returns the step to subtract)."""
+@njit(cache=True)
+def _two_loop(r, S, Yh, rh, count, head, gamma, Mw):
+    """d = H r by the L-BFGS two-loop recursion with H0 = gamma M over the ``count`` pairs of the
+    ring buffers S, Yh, rh (oldest at row ``head``); returns the step to subtract."""
+    mem = S.shape[0]
+    n = r.shape[0]
     q = r.copy()
+    a = np.empty(count)
+    for j in range(count - 1, -1, -1):  # newest to oldest
+        i = (head + j) % mem
+        acc = 0.0
+        for v in range(n):
+            acc += S[i, v] * q[v]
+        ai = rh[i] * acc
+        for v in range(n):
+            q[v] -= ai * Yh[i, v]
+        a[j] = ai
+    d = np.empty(n)
+    for v in range(n):
+        d[v] = gamma * Mw[v] * q[v]
+    for j in range(count):  # oldest to newest
+        i = (head + j) % mem
+        acc = 0.0
+        for v in range(n):
+            acc += Yh[i, v] * d[v]
+        bj = rh[i] * acc
+        for v in range(n):
+            d[v] += (a[j] - bj) * S[i, v]
+    return d
+
+
+def two_loop_reference(r, hist, gamma, Mw):
+    """NumPy twin of :func:`_two_loop` with the pairs as a list [(s, y, 1 / s.y), ...], oldest first."""
+    q = np.array(r, float)
     a = []
     for s, y, rh in reversed(hist):
         ai = rh * float(s @ q)
@@ -595,3 +635,36 @@ def _two_loop(r, hist, gamma, Mw):
         b = rh * float(y @ d)
         d += (ai - b) * s
     return d
+
+
+class _History:
+    """The L-BFGS pairs (s, y, 1 / s.y) in ring buffers of solver_lbfgs_memory rows."""
+
+    def __init__(self, mem: int, n: int):
+        self.S = np.zeros((mem, n))
+        self.Yh = np.zeros((mem, n))
+        self.rh = np.zeros(mem)
+        self.count = 0
+        self.head = 0
+
+    def fits(self, mem: int, n: int) -> bool:
+        return self.S.shape == (mem, n)
+
+    def append(self, s, y, rh) -> None:
+        mem = self.S.shape[0]
+        if self.count < mem:
+            i = (self.head + self.count) % mem
+            self.count += 1
+        else:
+            i = self.head
+            self.head = (self.head + 1) % mem
+        self.S[i] = s
+        self.Yh[i] = y
+        self.rh[i] = rh
+
+    def clear(self) -> None:
+        self.count = 0
+        self.head = 0
+
+    def direction(self, r, gamma, Mw):
+        return _two_loop(r, self.S, self.Yh, self.rh, self.count, self.head, gamma, Mw)

@@ -19,8 +19,9 @@ below overlap_tol.
 gradient, so it lies in the set above), removes its link component by the tangent projection
 (least squares in the metric M: a dense factorisation per link cluster of at most
 DIRECT_MAX_LINKS links, PCG for larger ones; PCG on the normal equations of a nearly singular
-linkage, with multipliers of 1e4 and more, stops with an error of order 1 in the reduced gradient) and its contact component by non-negative least squares
-(projected Gauss-Seidel over the touching pairs). It is therefore an upper bound on rho; the twin
+linkage, with multipliers of 1e4 and more, stops with an error of order 1 in the reduced
+gradient) and its contact component by non-negative least squares (projected Gauss-Seidel over
+the touching pairs). It is therefore an upper bound on rho; the twin
 :func:`stationarity_reference` solves the whole bounded least-squares problem densely
 (scipy ``lsq_linear``) and is the lower, exact value.
 """
