@@ -47,7 +47,6 @@ PROBES = [  # (label, overrides)
     ("cells seeded at t = 0, ordered sums", {"homeostasis_start": "seeded", "pair_count": "ordered"}),
     ("homeostasis 150 t_ref", {"t_homeostasis": 150.0}),
     ("converged minimiser (L-BFGS, residual 0.01)", {"solver_method": "lbfgs"}),
-    ("converged minimiser, no population cap", {"solver_method": "lbfgs", "cell_population_cap": "never"}),
 ]
 
 

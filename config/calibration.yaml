@@ -78,8 +78,8 @@ calibration:
     # the converged minimiser (issue 12): L-BFGS to a relative KKT residual <= 0.01 at every step
     # (the default stops on the energy decrease at a residual of ~0.1-0.5; docs/performance.md)
     lbfgs:    {set: {solver_method: lbfgs}, note: "L-BFGS to a KKT residual of 0.01 at every step"}
-    lbfgs_no_cap: {set: {solver_method: lbfgs, cell_population_cap: never},
-                   note: "no_cap with L-BFGS to a KKT residual of 0.01"}
+    # (lbfgs without the population cap is not in the study: its ~700-cell homeostasis alone ran
+    #  > 7 min per job and was stopped)
     # --- mechanics
     c1_1:     {set: {c1: 1.0}, note: "soft alignment of linked fibres"}
     c1_20:    {set: {c1: 20.0}, note: "stiff alignment of linked fibres"}

@@ -36,7 +36,7 @@ def test_paper_calibration_plan():
         hom += seeds * len({CAL["cases"][c]["tissue"] for c in cases})
         rec += seeds * len(cases)
     assert jobs["cal_homeostasis"] == hom == jobs["cal_injure"] and jobs["cal_reconstruct"] == rec
-    assert CAL["screen"] and (hom, rec) == (109, 217)  # the plan the config header's measured time is for
+    assert CAL["screen"] and (hom, rec) == (106, 211)  # the plan the config header's measured time is for
     assert jobs["cal_summary"] == 1 and jobs["cal_figure"] == 1
     assert "reconstruct" not in jobs and "homeostasis" not in jobs  # the main grid is not touched
     assert len(CAL["seeds"]) >= 3 and {"fig3_I", "fig3_II", "fig4_I", "fig4_II", "regular_Pf0", "moderate_I"} <= set(
