@@ -881,3 +881,26 @@ def test_two_loop_kernel_matches_reference():
                                    rtol=1e-12, atol=1e-12)
     h.clear()
     np.testing.assert_allclose(h.direction(r, 0.7, Mw), 0.7 * Mw * r, rtol=1e-15)
+
+
+def test_lbfgs_step_helpers_match_numpy():
+    from ecmfate.mechanics.minimiser import _scale_fibre_steps, _step_vector
+
+    rng = np.random.default_rng(9)
+    L, n, m = 6.0, 5, 7
+    X, Y, th = rng.uniform(-3, 3, (n, 2)), rng.uniform(-3, 3, (m, 2)), rng.normal(size=m)
+    Xt = wrap_positions(X + rng.normal(0, 0.5, X.shape), L)
+    Yt = wrap_positions(Y + rng.normal(0, 0.5, Y.shape), L)
+    tht = th + rng.normal(size=m)
+    out = np.empty(2 * n + 3 * m)
+    _step_vector(X, Y, th, Xt, Yt, tht, L, out)
+    want = np.concatenate([minimal_image(Xt - X, L).ravel(), minimal_image(Yt - Y, L).ravel(), tht - th])
+    np.testing.assert_allclose(out, want, atol=1e-14)
+    fc = np.array([-1, 0, 0, 2, 1, -1, 2])
+    cf = np.array([0.25, 0.0, 1.0])
+    dY, dth = rng.normal(size=(m, 2)), rng.normal(size=m)
+    oY, oth = np.empty_like(dY), np.empty_like(dth)
+    _scale_fibre_steps(dY, dth, fc, cf, oY, oth)
+    f = np.where(fc >= 0, cf[np.maximum(fc, 0)], 1.0)
+    np.testing.assert_array_equal(oY, dY * f[:, None])
+    np.testing.assert_array_equal(oth, dth * f)

@@ -325,21 +325,22 @@ def _links_pcg(links, ell, pk, pm, P, w_th, b, lam, tol, max_cg, vY, vth, r, z, 
 
 
 #: link clusters of at most this many links get their multipliers by a dense factorisation
-#: (:func:`_links_direct`) in the stationarity residual and in the "lbfgs" minimiser, larger ones by
+#: (:func:`_links_factor`) in the stationarity residual and in the "lbfgs" minimiser, larger ones by
 #: CG. Numerics only; the largest cluster of the paper-size states measured has 30 links.
 DIRECT_MAX_LINKS = 64
 
 
 @njit(cache=True)
-def _links_direct(links, ell, pk, pm, w_th, b, lam, a, e, N, Lc, y, x, keep):
-    """(J M J^T) lam = b for the links a..e-1 of one cluster by a dense Cholesky factorisation of
-    J M J^T (2 n_links square), pivots below 1e-14 of the largest diagonal entry dropped (their
-    lam component set to 0: a redundant link loop, where the system is singular but consistent).
+def _links_factor(links, ell, pk, pm, w_th, a, e, N, Lc, keep):
+    """Dense Cholesky factor Lc (and pivot flags keep) of J M J^T (2 n_links square) for the links
+    a..e-1 of one cluster, for :func:`_links_chol_solve`: (J M J^T) lam = b. Pivots below 1e-14 of
+    the largest diagonal entry are dropped (their lam component set to 0: a redundant link loop,
+    where the system is singular but consistent).
     Accurate to rounding (~ eps cond(J M J^T)) also on nearly singular linkages, where CG on the
     normal equations stops with a large error in J^T lam. The 2 x 2 block of links c, c' is
     sum over their shared fibres f of s_c s_c' (I + w_th l_cf l_c'f p_f p_f^T) (s = +1 on the
-    first fibre of a link, -1 on the second; p_f = omega_perp(theta_f)). N, Lc, y, x, keep are
-    work arrays of at least 2 n_links rows."""
+    first fibre of a link, -1 on the second; p_f = omega_perp(theta_f)). N is a work array, Lc
+    and keep (2 n_links rows) receive the factor."""
     n = 2 * (e - a)
     for ci in range(a, e):
         ii = 2 * (ci - a)
@@ -393,6 +394,12 @@ def _links_direct(links, ell, pk, pm, w_th, b, lam, a, e, N, Lc, y, x, keep):
             for q in range(j):
                 acc -= Lc[i, q] * Lc[j, q]
             Lc[i, j] = acc / Lc[j, j]
+
+
+@njit(cache=True)
+def _links_chol_solve(b, lam, a, e, Lc, keep, y, x):
+    """lam[a:e] from b[a:e] with the factor of :func:`_links_factor` (y, x work arrays)."""
+    n = 2 * (e - a)
     for i in range(n):
         y[i] = 0.0
         if not keep[i]:
@@ -415,39 +422,19 @@ def _links_direct(links, ell, pk, pm, w_th, b, lam, a, e, N, Lc, y, x, keep):
 
 
 @njit(cache=True)
-def _links_solve(links, ell, pk, pm, P, w_th, b, lam, tol, max_cg, starts, vY, vth, eps, max_direct=0):
+def _links_solve(links, ell, pk, pm, P, w_th, b, lam, tol, max_cg, starts, vY, vth, eps):
     """(J M J^T) lam = b cluster by cluster (the matrix is block diagonal over the connected
     components of the link graph, so every cluster converges at its own pace and the cost
-    stays linear in the number of links): clusters of at most ``max_direct`` links by the dense
-    factorisation :func:`_links_direct` (eps ignored), the others by PCG. Returns the total number
-    of CG iterations."""
+    stays linear in the number of links). Returns the total number of CG iterations."""
     nl = links.shape[0]
     r = np.empty((nl, 2))
     z = np.empty((nl, 2))
     d = np.empty((nl, 2))
     Ad = np.empty((nl, 2))
-    lmax = 0  # the largest cluster solved directly: size of the work arrays
-    for q in range(starts.shape[0] - 1):
-        sz = starts[q + 1] - starts[q]
-        if 1 < sz <= max_direct and sz > lmax:
-            lmax = sz
-    N = np.empty((2 * lmax, 2 * lmax))
-    Lc = np.empty((2 * lmax, 2 * lmax))
-    y = np.empty(2 * lmax)
-    x = np.empty(2 * lmax)
-    keep = np.empty(2 * lmax, np.bool_)
     it = 0
     for q in range(starts.shape[0] - 1):
-        a0 = starts[q]
-        sz = starts[q + 1] - a0
-        if sz == 1 and max_direct > 0:  # one link: the 2 x 2 block is the whole matrix, P its inverse
-            lam[a0, 0] = P[a0, 0] * b[a0, 0] + P[a0, 1] * b[a0, 1]
-            lam[a0, 1] = P[a0, 1] * b[a0, 0] + P[a0, 2] * b[a0, 1]
-        elif sz <= max_direct:
-            _links_direct(links, ell, pk, pm, w_th, b, lam, a0, starts[q + 1], N, Lc, y, x, keep)
-        else:
-            it += _links_pcg(links, ell, pk, pm, P, w_th, b, lam, tol, max_cg, vY, vth, r, z, d, Ad,
-                             starts[q], starts[q + 1], eps)
+        it += _links_pcg(links, ell, pk, pm, P, w_th, b, lam, tol, max_cg, vY, vth, r, z, d, Ad,
+                         starts[q], starts[q + 1], eps)
     return it
 
 
@@ -521,11 +508,100 @@ def _project_links_newton(Y, theta, links, ell, L, w_th, tol, max_newton, max_cg
 
 
 @njit(cache=True)
+def _links_prepare(theta, links, ell, w_th, starts, max_direct):
+    """What the tangent projections at one configuration theta share: the link geometry (pk, pm,
+    the block-Jacobi P of :func:`_links_geometry`) and the Cholesky factors of J M J^T of every
+    cluster of 2..max_direct links (:func:`_links_factor`; flat buffers F, K with offsets fo, ko, -1
+    for clusters solved otherwise). Returns (pk, pm, P, F, fo, K, ko)."""
+    nl = links.shape[0]
+    pk = np.empty((nl, 2))
+    pm = np.empty((nl, 2))
+    P = np.empty((nl, 3))
+    _links_geometry(theta, links, ell, w_th, pk, pm, P)
+    nq = starts.shape[0] - 1
+    fo = np.full(nq, -1, np.int64)
+    ko = np.full(nq, -1, np.int64)
+    tot_f = 0
+    tot_k = 0
+    lmax = 0
+    for q in range(nq):
+        sz = starts[q + 1] - starts[q]
+        if 1 < sz <= max_direct:
+            fo[q] = tot_f
+            ko[q] = tot_k
+            tot_f += 4 * sz * sz
+            tot_k += 2 * sz
+            lmax = max(lmax, sz)
+    F = np.zeros(tot_f)
+    K = np.ones(tot_k, np.bool_)
+    N = np.empty((2 * lmax, 2 * lmax))
+    for q in range(nq):
+        if fo[q] >= 0:
+            n = 2 * (starts[q + 1] - starts[q])
+            _links_factor(links, ell, pk, pm, w_th, starts[q], starts[q + 1], N,
+                          F[fo[q]:fo[q] + n * n].reshape((n, n)), K[ko[q]:ko[q] + n])
+    return pk, pm, P, F, fo, K, ko
+
+
+@njit(cache=True)
+def _tangent_links_prepared(links, ell, w_th, gY, gth, mu, rtol, max_cg, starts, pk, pm, P, F, fo, K, ko):
+    """:func:`_tangent_links` with the geometry and factors of :func:`_links_prepare` (clusters of
+    one link in closed form, factored clusters by their Cholesky factor, the others by PCG)."""
+    nl = links.shape[0]
+    m = gY.shape[0]
+    b = np.empty((nl, 2))
+    _links_JM(links, ell, pk, pm, w_th, gY, gth, b, 0, nl)
+    bmax = 0.0
+    for c in range(nl):
+        bmax = max(bmax, math.sqrt(b[c, 0] * b[c, 0] + b[c, 1] * b[c, 1]))
+    vY = np.zeros((m, 2))
+    vth = np.zeros(m)
+    r = np.empty((nl, 2))
+    z = np.empty((nl, 2))
+    d = np.empty((nl, 2))
+    Ad = np.empty((nl, 2))
+    nmax = 0
+    for q in range(starts.shape[0] - 1):
+        nmax = max(nmax, 2 * (starts[q + 1] - starts[q]))
+    y = np.empty(nmax)
+    x = np.empty(nmax)
+    it = 0
+    for q in range(starts.shape[0] - 1):
+        a0 = starts[q]
+        e0 = starts[q + 1]
+        if e0 - a0 == 1:  # one link: the 2 x 2 block is the whole matrix, P its inverse
+            mu[a0, 0] = P[a0, 0] * b[a0, 0] + P[a0, 1] * b[a0, 1]
+            mu[a0, 1] = P[a0, 1] * b[a0, 0] + P[a0, 2] * b[a0, 1]
+        elif fo[q] >= 0:
+            n = 2 * (e0 - a0)
+            _links_chol_solve(b, mu, a0, e0, F[fo[q]:fo[q] + n * n].reshape((n, n)), K[ko[q]:ko[q] + n], y, x)
+        else:
+            it += _links_pcg(links, ell, pk, pm, P, w_th, b, mu, rtol * bmax, max_cg, vY, vth, r, z, d, Ad,
+                             a0, e0, 0.0)
+    _links_JT(links, ell, pk, pm, mu, vY, vth, 0, nl)
+    for c in range(nl):
+        for k in (links[c, 0], links[c, 1]):
+            if vth[k] != 0.0 or vY[k, 0] != 0.0 or vY[k, 1] != 0.0:
+                gY[k, 0] -= vY[k, 0]
+                gY[k, 1] -= vY[k, 1]
+                gth[k] -= vth[k]
+                vY[k, 0] = 0.0
+                vY[k, 1] = 0.0
+                vth[k] = 0.0
+    return it
+
+
+@njit(cache=True)
 def _tangent_links(theta, links, ell, w_th, gY, gth, mu, rtol, max_cg, starts, max_direct=0):
     """Project the gradient onto the tangent space of the link constraints (in place):
     g <- g - J^T mu with (J M J^T) mu = J M g, so that the step -M g satisfies J (M g) = 0 up to
     the CG residual (<= rtol max_c |(J M g)_c|). mu (the link multipliers) is the initial guess
-    and is returned updated. Links grouped by cluster. Returns the number of CG iterations."""
+    and is returned updated. Links grouped by cluster. With max_direct > 0 the clusters of at most
+    that many links are solved exactly (:func:`_links_prepare`, :func:`_tangent_links_prepared`);
+    with 0, all by PCG. Returns the number of CG iterations."""
+    if max_direct > 0:
+        pk, pm, P, F, fo, K, ko = _links_prepare(theta, links, ell, w_th, starts, max_direct)
+        return _tangent_links_prepared(links, ell, w_th, gY, gth, mu, rtol, max_cg, starts, pk, pm, P, F, fo, K, ko)
     nl = links.shape[0]
     m = gY.shape[0]
     pk = np.empty((nl, 2))
@@ -539,7 +615,7 @@ def _tangent_links(theta, links, ell, w_th, gY, gth, mu, rtol, max_cg, starts, m
         bmax = max(bmax, math.sqrt(b[c, 0] * b[c, 0] + b[c, 1] * b[c, 1]))
     vY = np.zeros((m, 2))
     vth = np.zeros(m)
-    it = _links_solve(links, ell, pk, pm, P, w_th, b, mu, rtol * bmax, max_cg, starts, vY, vth, 0.0, max_direct)
+    it = _links_solve(links, ell, pk, pm, P, w_th, b, mu, rtol * bmax, max_cg, starts, vY, vth, 0.0)
     # g -= J^T mu  (the update with M = identity on g: scale theta by 1 / w_th)
     _links_JT(links, ell, pk, pm, mu, vY, vth, 0, nl)
     for c in range(nl):

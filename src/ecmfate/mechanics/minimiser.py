@@ -14,9 +14,11 @@ from .constraints import (
     DIRECT_MAX_LINKS,
     _link_clusters,
     _link_error,
+    _links_prepare,
     _links_residual,
     _project,
     _tangent_links,
+    _tangent_links_prepared,
     _violations,
     constraint_violations,
 )
@@ -144,6 +146,32 @@ def _cluster_link_errors(Y, theta, links, ell, L, starts, out):
             px, py = _link_error(Y, theta, links, ell, L, c)
             w = max(w, px * px + py * py)
         out[q] = math.sqrt(w)
+
+
+@njit(cache=True)
+def _scale_fibre_steps(dY, dth, fc, cf, oY, oth):
+    """(oY, oth) = (dY, dth) times the step factor cf of each fibre's cluster (1 without links)."""
+    for k in range(dY.shape[0]):
+        f = cf[fc[k]] if fc[k] >= 0 else 1.0
+        oY[k, 0] = f * dY[k, 0]
+        oY[k, 1] = f * dY[k, 1]
+        oth[k] = f * dth[k]
+
+
+@njit(cache=True)
+def _step_vector(X, Y, th, Xt, Yt, tht, L, out):
+    """out = z' - z packed as (X, Y, theta), positions by the minimal image."""
+    n = X.shape[0]
+    m = Y.shape[0]
+    for i in range(n):
+        for c in range(2):
+            d = Xt[i, c] - X[i, c]
+            out[2 * i + c] = d - L * math.floor(d / L + 0.5)
+    for k in range(m):
+        for c in range(2):
+            d = Yt[k, c] - Y[k, c]
+            out[2 * n + 2 * k + c] = d - L * math.floor(d / L + 0.5)
+        out[2 * n + 2 * m + k] = tht[k] - th[k]
 
 
 def _fibre_clusters(pairs: np.ndarray, starts: np.ndarray, m: int) -> np.ndarray:
@@ -328,6 +356,7 @@ class _Ctx:
     cluster_damps: int = 0
     per_cluster: bool = False
     max_direct: int = 0
+    prepared: tuple | None = None
     merit_mu: np.ndarray | None = None
     psi_cur: np.ndarray | None = None
     psi_t: np.ndarray | None = None
@@ -397,8 +426,10 @@ def _tangent_gradient(c: _Ctx):
 
 def _stationary(c: _Ctx):
     """Relative KKT residual at the current iterate (:mod:`.stationarity`); the reduced gradient."""
+    if c.max_direct and len(c.pairs):  # shared with the direction's tangent projection (same theta)
+        c.prepared = _links_prepare(c.th, c.pairs, c.ell, c.params.solver_theta_factor, c.starts, c.max_direct)
     rho, rX, gTY, gTth = _residual(c.X, c.R, c.Y, c.th, c.gX, c.gY, c.gth, c.pairs, c.ell, c.starts, c.L,
-                                   c.params, c.nl, c.mu)
+                                   c.params, c.nl, c.mu, prepared=c.prepared)
     if c.best_is_current:
         c.rho_best = rho
     c.rho_cur = rho
@@ -470,7 +501,7 @@ def _loop_lbfgs(c: _Ctx) -> None:
 
     * **exact link multipliers**: the tangent projections (of the gradient, in the residual, and of
       the direction) solve (J M J^T) mu = J M g by a dense factorisation for every link cluster of at
-      most ``DIRECT_MAX_LINKS`` links (:func:`~.constraints._links_direct`), CG only for larger
+      most ``DIRECT_MAX_LINKS`` links (:func:`~.constraints._links_factor`), CG only for larger
       ones. Nearly singular linkages (flattened loops, sigma_min(J) ~ 1e-6) need multipliers of
       1e4-1e5; CG on the normal equations stops there with an error of order 1 in the reduced
       gradient, which the minimiser then chases and the residual reports;
@@ -501,7 +532,8 @@ def _loop_lbfgs(c: _Ctx) -> None:
         c.per_cluster = True
         c.max_direct = DIRECT_MAX_LINKS
         fc = _fibre_clusters(c.pairs, c.starts, m)
-        fc0 = np.maximum(fc, 0)
+        sdY = np.empty((m, 2))
+        sdth = np.empty(m)
         cf = np.ones(len(c.starts) - 1)  # per-cluster step factors
         cerr = np.empty(len(c.starts) - 1)
         c.psi_cur = np.zeros((len(c.pairs), 2))
@@ -533,16 +565,16 @@ def _loop_lbfgs(c: _Ctx) -> None:
             dth = d[2 * n + 2 * m:]
             if linked:  # keep the step in the tangent space of the links: d <- M P_T M^-1 d
                 dth /= w_th
-                c.cg_total += _tangent_links(c.th, c.pairs, c.ell, w_th, dY, dth, mu_d, p.solver_cg_rtol,
-                                             p.solver_cg_max_iter, c.starts, c.max_direct)
+                c.cg_total += _tangent_links_prepared(c.pairs, c.ell, w_th, dY, dth, mu_d, p.solver_cg_rtol,
+                                                      p.solver_cg_max_iter, c.starts, *c.prepared)
                 dth *= w_th
             alpha = 1.0
             # the quasi-Newton step gets 8 halvings, then the scaled gradient takes over (attempt 1)
             alpha_min = p.solver_min_step_factor if (attempt == 1 or not hist.count) else 2.0**-8
             while alpha >= alpha_min:
-                if linked:
-                    fs = np.where(fc >= 0, cf[fc0], 1.0)  # uniform per cluster: D d stays tangent
-                    ok, trial = _try(c, dX, dY * fs[:, None], dth * fs, alpha, alpha)
+                if linked:  # uniform per cluster: D d stays tangent
+                    _scale_fibre_steps(dY, dth, fc, cf, sdY, sdth)
+                    ok, trial = _try(c, dX, sdY, sdth, alpha, alpha)
                 else:
                     ok, trial = _try(c, dX, dY, dth, alpha, alpha)
                 if ok:
@@ -566,12 +598,8 @@ def _loop_lbfgs(c: _Ctx) -> None:
             break
         if linked:
             cf = np.minimum(1.0, np.maximum(2.0 * cf, 1e-3))
-        Xt, Yt, tht = trial[0], trial[1], trial[2]
-        sX = Xt - c.X
-        sY = Yt - c.Y
-        sX -= L * np.floor(sX / L + 0.5)
-        sY -= L * np.floor(sY / L + 0.5)
-        s_prev = np.concatenate([sX.ravel(), sY.ravel(), tht - c.th])
+        s_prev = np.empty(nvar)
+        _step_vector(c.X, c.Y, c.th, trial[0], trial[1], trial[2], L, s_prev)
         r_prev = r
         _accept(c, trial)
     # the stationary point of W_delta is the result (not the lowest exact W met on the way: that

@@ -35,7 +35,7 @@ from numba import njit
 
 from ..params import Params
 from ..state import Tissue, minimal_image
-from .constraints import DIRECT_MAX_LINKS, _link_clusters, _tangent_links
+from .constraints import DIRECT_MAX_LINKS, _link_clusters, _tangent_links, _tangent_links_prepared
 from .energy import _eval, _factors, energy_and_gradient_reference
 from .neighbour_lists import NeighbourLists, update_neighbour_lists
 from .strength import cell_fiber_strength_reference
@@ -98,7 +98,7 @@ def _contact_nnls(X, R, cc, L, gX, gap_tol, sweeps, rX):
 
 
 def _residual(X, R, Y, th, gX, gY, gth, pairs, ell, starts, L, params: Params, nl: NeighbourLists, mu,
-              max_direct: int = DIRECT_MAX_LINKS):
+              max_direct: int = DIRECT_MAX_LINKS, prepared=None):
     """Cheap relative KKT residual at z from g = grad W_delta(z) (see the module docstring).
     Returns (rho, rX, gTY, gTth): the residual and the reduced gradient (contact and link
     components removed). ``mu`` (link multipliers) is the warm start and is updated in place.
@@ -107,8 +107,12 @@ def _residual(X, R, Y, th, gX, gY, gth, pairs, ell, starts, L, params: Params, n
     gn2 = float(np.sum(gX * gX) + np.sum(gY * gY) + w * np.sum(gth * gth))
     if len(pairs):
         gTY, gTth = gY.copy(), gth.copy()
-        _tangent_links(th, pairs, ell, w, gTY, gTth, mu, params.solver_cg_rtol, params.solver_cg_max_iter, starts,
-                       max_direct)
+        if prepared is not None:  # geometry and factors of _links_prepare at th
+            _tangent_links_prepared(pairs, ell, w, gTY, gTth, mu, params.solver_cg_rtol, params.solver_cg_max_iter,
+                                    starts, *prepared)
+        else:
+            _tangent_links(th, pairs, ell, w, gTY, gTth, mu, params.solver_cg_rtol, params.solver_cg_max_iter,
+                           starts, max_direct)
     else:
         gTY, gTth = gY, gth
     rX = np.empty_like(gX)
