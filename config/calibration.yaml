@@ -12,13 +12,14 @@
 # then the variant's `set:`. Numbers must be YAML numbers (1.0e-3, not 1e-3).
 #
 # Run time, measured (2026-12-15, paper size, 2 cores, `snakemake calibration --cores 2`): the whole
-# plan below (23 variants; 97 homeostases, 97 injuries, 193 reconstructions) ran in four rounds as the
+# plan below (24 variants; 106 homeostases, 106 injuries, 211 reconstructions) ran in five rounds as the
 # study went: the first screen (15 variants x 1 seed; 8.7 min on one core, then 9.0 min on two), the
 # second round (6 variants) 5.7 min, the confirmation (4 variants x seeds 2, 3) 8.8 min, the third round
-# (4 rho_0 variants) 4.6 min: about 33 min on 2 cores in all. Jobs: 3264 core-s (logs/benchmarks/
-# calibration/); one variant x one seed
-# costs 60-100 core-s with the cap and ~250 core-s without it (no_cap: ~700 cells, 3.4x slower
-# reconstructions). Results and the choice they led to: docs/model.md §6.5.
+# (4 rho_0 variants) 4.6 min, the lbfgs variant (3 seeds) about 15 min: about 48 min on 2 cores in all.
+# Jobs: 4250 core-s (logs/benchmarks/calibration/); one variant x one seed costs 60-100 core-s with the
+# cap, ~250 core-s without it (no_cap: ~700 cells, 3.4x slower reconstructions) and ~330 core-s with
+# lbfgs (the dynamic tissue's runs are 5-10x slower with it). Results and the choice they led to:
+# docs/model.md §6.5.
 
 calibration:
   seeds: [1, 2, 3]

@@ -119,8 +119,9 @@ class Params:
     solver_cg_max_iter: int = _d(1000, "cap on CG iterations per linear solve of the link projections",
                                  "pure numerics (safety)")
     solver_method: str = _d("projected_gradient", "minimiser of relax: 'projected_gradient' (reference) or "
-                            "'lbfgs' (limited-memory BFGS direction on the KKT-reduced gradient, same "
-                            "projections and Armijo test)",
+                            "'lbfgs' (limited-memory BFGS on the KKT-reduced gradient with exact per-cluster "
+                            "link multipliers, per-cluster step control and a Lagrangian-merit Armijo test; "
+                            "stops at solver_residual_rtol)",
                             "pure numerics (issue 12); see docs/performance.md for the measured trade-off")
     solver_residual_rtol: float = _d(0.01, "stop when the relative KKT residual |reduced grad W_delta|_M / "
                                      "|grad W_delta|_M is below this (ecmfate.mechanics.stationarity)",
