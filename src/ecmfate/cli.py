@@ -87,6 +87,14 @@ def _cmd_relax(args):
         raise _numerical("relax", tissue.t, exc) from None
     io.write_run(args.output, params, [relaxed], protocols.timeseries_of([relaxed], params, relax_infos=[info]),
                  io.provenance(seed=None, source=str(args.input)))
+    if params.solver_method == "lbfgs" or params.solver_energy_rtol == 0.0:
+        stop = f"stops at KKT residual <= {params.solver_residual_rtol:g}"
+    else:
+        stop = f"stops when the energy decrease < {params.solver_energy_rtol:g} |W|"
+    print(f"relaxed ({params.solver_method}, {stop}): {info.iterations} iterations, "
+          f"{'converged' if info.converged else 'iteration cap reached'}; energy {info.energy_start:.6g} -> "
+          f"{info.energy:.6g}; relative KKT residual {info.residual:.3g}; max overlap {info.max_overlap:.2g}, "
+          f"max link error {info.max_link_error:.2g}")
 
 
 def _cmd_info(args):
