@@ -48,6 +48,7 @@ from __future__ import annotations
 from .constraints import (  # noqa: F401
                           DIRECT_MAX_LINKS,
                           _cell_overlaps,
+                          _cluster_link_errors,
                           _clusters_above,
                           _link_clusters,
                           _link_error,
@@ -97,7 +98,6 @@ from .energy import (  # noqa: F401
 from .minimiser import (  # noqa: F401
                           RelaxError,
                           RelaxInfo,
-                          _cluster_link_errors,
                           _directional,
                           _fibre_clusters,
                           _finite,

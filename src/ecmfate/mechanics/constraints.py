@@ -511,8 +511,9 @@ def _project_links_newton(Y, theta, links, ell, L, w_th, tol, max_newton, max_cg
 def _links_prepare(theta, links, ell, w_th, starts, max_direct):
     """What the tangent projections at one configuration theta share: the link geometry (pk, pm,
     the block-Jacobi P of :func:`_links_geometry`) and the Cholesky factors of J M J^T of every
-    cluster of 2..max_direct links (:func:`_links_factor`; flat buffers F, K with offsets fo, ko, -1
-    for clusters solved otherwise). Returns (pk, pm, P, F, fo, K, ko)."""
+    cluster of 2..max_direct links (:func:`_links_factor`; flat buffers F, K with offsets fo, ko;
+    fo = -2 marks a single link, solved in closed form when max_direct >= 1, and -1 a cluster left to
+    PCG). Returns (pk, pm, P, F, fo, K, ko)."""
     nl = links.shape[0]
     pk = np.empty((nl, 2))
     pm = np.empty((nl, 2))
@@ -526,7 +527,9 @@ def _links_prepare(theta, links, ell, w_th, starts, max_direct):
     lmax = 0
     for q in range(nq):
         sz = starts[q + 1] - starts[q]
-        if 1 < sz <= max_direct:
+        if sz == 1 and max_direct >= 1:
+            fo[q] = -2  # one link: the 2 x 2 block is the whole matrix, P its inverse
+        elif 1 < sz <= max_direct:
             fo[q] = tot_f
             ko[q] = tot_k
             tot_f += 4 * sz * sz
@@ -545,8 +548,8 @@ def _links_prepare(theta, links, ell, w_th, starts, max_direct):
 
 @njit(cache=True)
 def _tangent_links_prepared(links, ell, w_th, gY, gth, mu, rtol, max_cg, starts, pk, pm, P, F, fo, K, ko):
-    """:func:`_tangent_links` with the geometry and factors of :func:`_links_prepare` (clusters of
-    one link in closed form, factored clusters by their Cholesky factor, the others by PCG)."""
+    """:func:`_tangent_links` with the geometry and factors of :func:`_links_prepare` (single links
+    in closed form, factored clusters by their Cholesky factor, the others by PCG)."""
     nl = links.shape[0]
     m = gY.shape[0]
     b = np.empty((nl, 2))
@@ -569,7 +572,7 @@ def _tangent_links_prepared(links, ell, w_th, gY, gth, mu, rtol, max_cg, starts,
     for q in range(starts.shape[0] - 1):
         a0 = starts[q]
         e0 = starts[q + 1]
-        if e0 - a0 == 1:  # one link: the 2 x 2 block is the whole matrix, P its inverse
+        if fo[q] == -2:  # one link: the 2 x 2 block is the whole matrix, P its inverse
             mu[a0, 0] = P[a0, 0] * b[a0, 0] + P[a0, 1] * b[a0, 1]
             mu[a0, 1] = P[a0, 1] * b[a0, 0] + P[a0, 2] * b[a0, 1]
         elif fo[q] >= 0:
@@ -597,37 +600,10 @@ def _tangent_links(theta, links, ell, w_th, gY, gth, mu, rtol, max_cg, starts, m
     g <- g - J^T mu with (J M J^T) mu = J M g, so that the step -M g satisfies J (M g) = 0 up to
     the CG residual (<= rtol max_c |(J M g)_c|). mu (the link multipliers) is the initial guess
     and is returned updated. Links grouped by cluster. With max_direct > 0 the clusters of at most
-    that many links are solved exactly (:func:`_links_prepare`, :func:`_tangent_links_prepared`);
-    with 0, all by PCG. Returns the number of CG iterations."""
-    if max_direct > 0:
-        pk, pm, P, F, fo, K, ko = _links_prepare(theta, links, ell, w_th, starts, max_direct)
-        return _tangent_links_prepared(links, ell, w_th, gY, gth, mu, rtol, max_cg, starts, pk, pm, P, F, fo, K, ko)
-    nl = links.shape[0]
-    m = gY.shape[0]
-    pk = np.empty((nl, 2))
-    pm = np.empty((nl, 2))
-    P = np.empty((nl, 3))
-    b = np.empty((nl, 2))
-    _links_geometry(theta, links, ell, w_th, pk, pm, P)
-    _links_JM(links, ell, pk, pm, w_th, gY, gth, b, 0, nl)
-    bmax = 0.0
-    for c in range(nl):
-        bmax = max(bmax, math.sqrt(b[c, 0] * b[c, 0] + b[c, 1] * b[c, 1]))
-    vY = np.zeros((m, 2))
-    vth = np.zeros(m)
-    it = _links_solve(links, ell, pk, pm, P, w_th, b, mu, rtol * bmax, max_cg, starts, vY, vth, 0.0)
-    # g -= J^T mu  (the update with M = identity on g: scale theta by 1 / w_th)
-    _links_JT(links, ell, pk, pm, mu, vY, vth, 0, nl)
-    for c in range(nl):
-        for k in (links[c, 0], links[c, 1]):
-            if vth[k] != 0.0 or vY[k, 0] != 0.0 or vY[k, 1] != 0.0:
-                gY[k, 0] -= vY[k, 0]
-                gY[k, 1] -= vY[k, 1]
-                gth[k] -= vth[k]
-                vY[k, 0] = 0.0
-                vY[k, 1] = 0.0
-                vth[k] = 0.0
-    return it
+    that many links are solved exactly (:func:`_links_prepare`); with 0, all by PCG. Returns the
+    number of CG iterations."""
+    pk, pm, P, F, fo, K, ko = _links_prepare(theta, links, ell, w_th, starts, max_direct)
+    return _tangent_links_prepared(links, ell, w_th, gY, gth, mu, rtol, max_cg, starts, pk, pm, P, F, fo, K, ko)
 
 
 # ---- NumPy / Python twins of the constraint kernels (slow, obvious; compared in the tests)
@@ -789,17 +765,26 @@ def project_links_gs_reference(Y, theta, pairs, ell, L, w_th, tol, max_sweeps):
 
 
 @njit(cache=True)
-def _clusters_above(Y, theta, links, ell, L, starts, tol):
-    """The links of the clusters whose max |Psi| exceeds tol: (link indices, cluster starts)."""
-    idx = np.empty(links.shape[0], np.int64)
-    sub_starts = [0]
-    n = 0
+def _cluster_link_errors(Y, theta, links, ell, L, starts, out):
+    """out[q] = max |Psi_c| over the links c of cluster q (links grouped as by _link_clusters)."""
     for q in range(starts.shape[0] - 1):
         w = 0.0
         for c in range(starts[q], starts[q + 1]):
             px, py = _link_error(Y, theta, links, ell, L, c)
-            w = max(w, math.sqrt(px * px + py * py))
-        if w > tol:
+            w = max(w, px * px + py * py)
+        out[q] = math.sqrt(w)
+
+
+@njit(cache=True)
+def _clusters_above(Y, theta, links, ell, L, starts, tol):
+    """The links of the clusters whose max |Psi| exceeds tol: (link indices, cluster starts)."""
+    err = np.empty(starts.shape[0] - 1)
+    _cluster_link_errors(Y, theta, links, ell, L, starts, err)
+    idx = np.empty(links.shape[0], np.int64)
+    sub_starts = [0]
+    n = 0
+    for q in range(starts.shape[0] - 1):
+        if err[q] > tol:
             for c in range(starts[q], starts[q + 1]):
                 idx[n] = c
                 n += 1

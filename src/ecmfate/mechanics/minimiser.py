@@ -12,8 +12,8 @@ from ..params import Params
 from ..state import Tissue
 from .constraints import (
     DIRECT_MAX_LINKS,
+    _cluster_link_errors,
     _link_clusters,
-    _link_error,
     _links_prepare,
     _links_residual,
     _project,
@@ -135,17 +135,6 @@ def directional_reference(X, Y, th, Xt, Yt, tht, gX, gY, gth, L):
 
     return float(np.sum(gX * minimal_image(Xt - X, L)) + np.sum(gY * minimal_image(Yt - Y, L))
                  + np.sum(gth * (tht - th)))
-
-
-@njit(cache=True)
-def _cluster_link_errors(Y, theta, links, ell, L, starts, out):
-    """out[q] = max |Psi_c| over the links c of cluster q (links grouped as by _link_clusters)."""
-    for q in range(starts.shape[0] - 1):
-        w = 0.0
-        for c in range(starts[q], starts[q + 1]):
-            px, py = _link_error(Y, theta, links, ell, L, c)
-            w = max(w, px * px + py * py)
-        out[q] = math.sqrt(w)
 
 
 @njit(cache=True)
@@ -353,7 +342,6 @@ class _Ctx:
     rho_cur: float | None = None
     best_is_current: bool = True
     scale_out: float = 1.0
-    cluster_damps: int = 0
     per_cluster: bool = False
     max_direct: int = 0
     prepared: tuple | None = None
@@ -588,7 +576,6 @@ def _loop_lbfgs(c: _Ctx) -> None:
                     if bad.any() and np.any(cf[bad] > 0.0):
                         cf[bad] *= 0.25
                         cf[cf < 1e-3] = 0.0
-                        c.cluster_damps += 1
                         continue
                 alpha *= 0.5
             if accepted or not hist.count:
