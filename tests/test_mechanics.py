@@ -599,6 +599,32 @@ def test_max_displacement_matches_reference():
     assert M._max_displacement(P, P, L) == 0.0
 
 
+def test_drift_matches_reference():
+    """The one-call validity test of the lists: both largest displacements and the largest radius."""
+    from ecmfate.mechanics.neighbour_lists import _drift
+
+    rng = np.random.default_rng(31)
+    L = 9.0
+    X = rng.uniform(-L / 2, L / 2, (20, 2))
+    Y = rng.uniform(-L / 2, L / 2, (60, 2))
+    R = rng.uniform(0.2, 1.0, 20)
+    X2 = wrap_positions(X + rng.normal(0, 0.3, X.shape), L)
+    Y2 = wrap_positions(Y + rng.normal(0, 0.3, Y.shape), L)
+    dx, dy, r = _drift(X2, X, Y2, Y, R, L)
+    assert dx == M.max_displacement_reference(X2, X, L)
+    assert dy == M.max_displacement_reference(Y2, Y, L)
+    assert r == R.max()
+    assert _drift(X, X, Y, Y, np.zeros(0), L) == (0.0, 0.0, 0.0)
+
+
+def test_mobility_norm_matches_numpy():
+    from ecmfate.mechanics.stationarity import _norm2_M
+
+    rng = np.random.default_rng(32)
+    a, b, c = rng.normal(size=(7, 2)), rng.normal(size=(11, 2)), rng.normal(size=11)
+    assert _norm2_M(a, b, c, 8.3) == pytest.approx(np.sum(a * a) + np.sum(b * b) + 8.3 * np.sum(c * c), rel=1e-14)
+
+
 def test_trial_step_and_directional_match_reference():
     rng = np.random.default_rng(31)
     L, n, m = 6.0, 9, 20

@@ -256,20 +256,25 @@ def relax(tissue: Tissue, params: Params, nl: NeighbourLists | None = None) -> t
     nl = update_neighbour_lists(nl, t, params)
     delta = params.solver_kink_smoothing
     X, Y, th = t.X, t.Y, t.theta
-    out, gX, gY, gth = _eval(X, R, Y, th, Wk, pairs, L, params, nl, True, delta)
-    energy_start = float(out[0] + out[1] + out[2])
     ov, le = _violations(X, R, Y, th, pairs, ell, L, params, nl)
     ov_ok = params.solver_projection_tol_factor * params.overlap_tol  # solver targets: accepted
     le_ok = params.solver_projection_trigger * params.link_tol        # iterates stay within them
     work = 0
     if ov > ov_ok or le > le_ok:
-        # project the start within the targets, so that the projection of a short step is a short
-        # move (otherwise no step length can pass the Armijo test)
+        # the input's energy only (its gradient is not needed), then project the start within the
+        # targets, so that the projection of a short step is a short move (otherwise no step length
+        # can pass the Armijo test)
+        out, *_ = _eval(X, R, Y, th, Wk, pairs, L, params, nl, False, delta)
+        energy_start = float(out[0] + out[1] + out[2])
         w_, ov, le = _project(X, R, Y, th, pairs, ell, L, params, nl, starts, initial=True)
         work += w_
         out, gX, gY, gth = _eval(X, R, Y, th, Wk, pairs, L, params, nl, True, delta)
+    else:
+        out, gX, gY, gth = _eval(X, R, Y, th, Wk, pairs, L, params, nl, True, delta)
+        energy_start = float(out[0] + out[1] + out[2])
     best = (X.copy(), Y.copy(), th.copy(), ov, le, float(out[4]))
-    E_best = float(out[0] + out[1] + out[2]) if (ov <= params.overlap_tol and le <= params.link_tol) else math.inf
+    E_exact = float(out[0] + out[1] + out[2])  # the kernel's out[0:3] are the exact (unsmoothed) parts of W
+    E_best = E_exact if (ov <= params.overlap_tol and le <= params.link_tol) else math.inf
     E = float(out[4])
     if not (math.isfinite(E) and _finite(X, Y, th)):
         raise RelaxError(f"relax: energy or positions are non-finite at the start (W = {energy_start})")
@@ -277,7 +282,7 @@ def relax(tissue: Tissue, params: Params, nl: NeighbourLists | None = None) -> t
     mu = _warm_mu(nl, pairs)
     ctx = _Ctx(X=X, R=R, Y=Y, th=th, Wk=Wk, pairs=pairs, ell=ell, starts=starts, L=L, params=params, nl=nl,
                mu=mu, ov_ok=ov_ok, le_ok=le_ok, E=E, gX=gX, gY=gY, gth=gth, best=best, E_best=E_best,
-               scale=scale, work=work)
+               E_exact=E_exact, scale=scale, work=work)
     if params.solver_method == "projected_gradient":
         _loop_projected_gradient(ctx)
     elif params.solver_method == "lbfgs":
@@ -332,6 +337,7 @@ class _Ctx:
     gth: np.ndarray
     best: tuple
     E_best: float
+    E_exact: float  # exact W of the current iterate (out[0:3] of its evaluation)
     scale: float
     work: int = 0
     iterations: int = 0
@@ -390,6 +396,7 @@ def _accept(c: _Ctx, trial) -> float:
     c.gX, c.gY, c.gth = gXt, gYt, gtht
     c.E = Et
     Ex = float(out_t[0] + out_t[1] + out_t[2])
+    c.E_exact = Ex
     if Ex < c.E_best:
         c.E_best = Ex
         c.best = (c.X.copy(), c.Y.copy(), c.th.copy(), ov_t, le_t, Et)
@@ -591,9 +598,8 @@ def _loop_lbfgs(c: _Ctx) -> None:
         _accept(c, trial)
     # the stationary point of W_delta is the result (not the lowest exact W met on the way: that
     # iterate may be far from stationary; the two differ by at most W~ delta / (4 g) per shell term)
-    Ex = _exact(c)
     c.best = (c.X.copy(), c.Y.copy(), c.th.copy(), 0.0, 0.0, c.E)
-    c.E_best = Ex
+    c.E_best = c.E_exact
     c.best_is_current = True
     c.rho_best = c.rho_cur
     c.nl.solver_history = (key, hist)
@@ -601,9 +607,24 @@ def _loop_lbfgs(c: _Ctx) -> None:
     c.scale_out = c.scale
 
 
-def _exact(c: _Ctx) -> float:
-    out, *_ = _eval(c.X, c.R, c.Y, c.th, c.Wk, c.pairs, c.L, c.params, c.nl, False, 0.0)
-    return float(out[0] + out[1] + out[2])
+@njit(cache=True)
+def _row_dot(A, i, x):
+    """A[i] . x with four interleaved partial sums (a fixed summation order, which the compiler can
+    vectorise without reassociating: deterministic)."""
+    n = x.shape[0]
+    a0 = 0.0
+    a1 = 0.0
+    a2 = 0.0
+    a3 = 0.0
+    n4 = n - n % 4
+    for v in range(0, n4, 4):
+        a0 += A[i, v] * x[v]
+        a1 += A[i, v + 1] * x[v + 1]
+        a2 += A[i, v + 2] * x[v + 2]
+        a3 += A[i, v + 3] * x[v + 3]
+    for v in range(n4, n):
+        a0 += A[i, v] * x[v]
+    return (a0 + a1) + (a2 + a3)
 
 
 @njit(cache=True)
@@ -616,10 +637,7 @@ def _two_loop(r, S, Yh, rh, count, head, gamma, Mw):
     a = np.empty(count)
     for j in range(count - 1, -1, -1):  # newest to oldest
         i = (head + j) % mem
-        acc = 0.0
-        for v in range(n):
-            acc += S[i, v] * q[v]
-        ai = rh[i] * acc
+        ai = rh[i] * _row_dot(S, i, q)
         for v in range(n):
             q[v] -= ai * Yh[i, v]
         a[j] = ai
@@ -628,12 +646,9 @@ def _two_loop(r, S, Yh, rh, count, head, gamma, Mw):
         d[v] = gamma * Mw[v] * q[v]
     for j in range(count):  # oldest to newest
         i = (head + j) % mem
-        acc = 0.0
+        cj = a[j] - rh[i] * _row_dot(Yh, i, d)
         for v in range(n):
-            acc += Yh[i, v] * d[v]
-        bj = rh[i] * acc
-        for v in range(n):
-            d[v] += (a[j] - bj) * S[i, v]
+            d[v] += cj * S[i, v]
     return d
 
 

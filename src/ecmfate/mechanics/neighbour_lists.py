@@ -39,6 +39,16 @@ def _max_displacement(P, Pref, L):
     return math.sqrt(best)
 
 
+@njit(cache=True)
+def _drift(X, X_ref, Y, Y_ref, R, L):
+    """(max cell displacement, max fibre displacement, max radius): what :meth:`NeighbourLists.is_valid`
+    tests, in one call."""
+    r_max = 0.0
+    for i in range(R.shape[0]):
+        r_max = max(r_max, R[i])
+    return _max_displacement(X, X_ref, L), _max_displacement(Y, Y_ref, L), r_max
+
+
 def max_displacement_reference(P, Pref, L):
     """NumPy twin of :func:`_max_displacement`."""
     from ..state import minimal_image
@@ -101,9 +111,7 @@ class NeighbourLists:
                 or _params_key(params) != self.key):
             return False
         skin = params.neighbour_skin
-        dx = _max_displacement(X, self.X_ref, box_length)
-        dy = _max_displacement(Y, self.Y_ref, box_length)
-        r_now = float(R.max()) if len(R) else 0.0
+        dx, dy, r_now = _drift(X, self.X_ref, Y, self.Y_ref, R, box_length)
         grow = max(0.0, r_now - self.R_ref_max)
         grow_cf = max(0.0, _reach_cf(params, r_now) - _reach_cf(params, self.R_ref_max))
         return dx + dy + grow_cf <= skin and 2.0 * dy <= skin and 2.0 * (dx + grow) <= skin
