@@ -617,13 +617,6 @@ def test_drift_matches_reference():
     assert _drift(X, X, Y, Y, np.zeros(0), L) == (0.0, 0.0, 0.0)
 
 
-def test_mobility_norm_matches_numpy():
-    from ecmfate.mechanics.stationarity import _norm2_M
-
-    rng = np.random.default_rng(32)
-    a, b, c = rng.normal(size=(7, 2)), rng.normal(size=(11, 2)), rng.normal(size=11)
-    assert _norm2_M(a, b, c, 8.3) == pytest.approx(np.sum(a * a) + np.sum(b * b) + 8.3 * np.sum(c * c), rel=1e-14)
-
 
 def test_trial_step_and_directional_match_reference():
     rng = np.random.default_rng(31)

@@ -97,20 +97,6 @@ def _contact_nnls(X, R, cc, L, gX, gap_tol, sweeps, rX):
     return n_act
 
 
-@njit(cache=True)
-def _norm2_M(aX, aY, ath, w):
-    """|(aX, aY, ath)|_M^2 = |aX|^2 + |aY|^2 + w |ath|^2."""
-    sx = 0.0
-    for i in range(aX.shape[0]):
-        sx += aX[i, 0] * aX[i, 0] + aX[i, 1] * aX[i, 1]
-    sy = 0.0
-    st = 0.0
-    for k in range(aY.shape[0]):
-        sy += aY[k, 0] * aY[k, 0] + aY[k, 1] * aY[k, 1]
-        st += ath[k] * ath[k]
-    return sx + sy + w * st
-
-
 def _residual(X, R, Y, th, gX, gY, gth, pairs, ell, starts, L, params: Params, nl: NeighbourLists, mu,
               max_direct: int = DIRECT_MAX_LINKS, prepared=None):
     """Cheap relative KKT residual at z from g = grad W_delta(z) (see the module docstring).
@@ -118,7 +104,7 @@ def _residual(X, R, Y, th, gX, gY, gth, pairs, ell, starts, L, params: Params, n
     components removed). ``mu`` (link multipliers) is the warm start and is updated in place.
     ``nl.cell_cell`` must be valid for X."""
     w = params.solver_theta_factor
-    gn2 = _norm2_M(gX, gY, gth, w)
+    gn2 = float(np.sum(gX * gX) + np.sum(gY * gY) + w * np.sum(gth * gth))
     if len(pairs):
         gTY, gTth = gY.copy(), gth.copy()
         if prepared is not None:  # geometry and factors of _links_prepare at th
@@ -134,7 +120,7 @@ def _residual(X, R, Y, th, gX, gY, gth, pairs, ell, starts, L, params: Params, n
         _contact_nnls(X, R, nl.cell_cell, L, gX, params.overlap_tol, 50, rX)
     else:
         rX[:] = gX
-    rn2 = _norm2_M(rX, gTY, gTth, w)
+    rn2 = float(np.sum(rX * rX) + np.sum(gTY * gTY) + w * np.sum(gTth * gTth))
     rho = math.sqrt(rn2 / gn2) if gn2 > 0.0 else 0.0
     return rho, rX, gTY, gTth
 
