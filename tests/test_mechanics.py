@@ -696,6 +696,36 @@ def test_links_residual_and_newton_match_reference(params):
             assert worst <= 1e-10 and rworst <= 1e-10
 
 
+
+def test_newton_stall_exit_on_an_inconsistent_loop():
+    """Three fibres linked in a triangle whose attachment distances (0.1, 0.1, 0.5 along the rods)
+    violate the triangle inequality: no configuration satisfies Psi = 0. Without the stall exit the
+    projection runs all its Newton iterations at the least-squares floor; with it (the lbfgs
+    method's per-cluster projection) it stops within a few, at the same floor. On a consistent
+    triangle (0.1, 0.1, 0.15) the exit changes nothing: both reach the tolerance identically."""
+    from ecmfate.mechanics.constraints import NEWTON_STALL_RTOL, _link_clusters, _links_sumsq
+
+    L, w = 10.0, 12.0 / 1.44
+    pairs = np.array([[0, 1], [1, 2], [0, 2]])
+    rng = np.random.default_rng(5)
+    Y0 = np.array([[0.0, 0.0], [0.3, 0.2], [0.1, 0.5]]) + rng.normal(0, 0.05, (3, 2))
+    th0 = np.array([0.0, 1.0, 2.0])
+    for far_end, consistent in ((0.5, False), (0.15, True)):
+        ell = np.array([[-0.05, 0.0], [0.1, far_end], [0.05, 0.0]])
+        order, starts = _link_clusters(pairs, 3)
+        pr, el = pairs[order], ell[order]
+        got = []
+        for stall in (0.0, NEWTON_STALL_RTOL):
+            Y, th = Y0.copy(), th0.copy()
+            nn, _, worst = M._project_links_newton(Y, th, pr, el, L, w, 1e-8, 200, 1000, starts, stall)
+            got.append((nn, worst, _links_sumsq(Y, th, pr, el, L), Y, th))
+        (n0, w0, f0, Y0_, th0_), (n1, w1, f1, Y1_, th1_) = got
+        if consistent:
+            assert w0 <= 1e-8 and n0 == n1 and np.array_equal(Y0_, Y1_) and np.array_equal(th0_, th1_)
+        else:
+            assert w0 > 0.1 and n0 == 200  # the floor: |Psi| stays large, every iteration is spent
+            assert n1 <= 10 and f1 <= (1 + 1e-4) * f0 and abs(w1 - w0) <= 1e-4 * w0
+
 # ------------------------------------------------------------------ the stopping test (KKT residual)
 def test_stationarity_twin_hand_cases(params):
     L = params.box_length

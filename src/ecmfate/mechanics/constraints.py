@@ -329,6 +329,10 @@ def _links_pcg(links, ell, pk, pm, P, w_th, b, lam, tol, max_cg, vY, vth, r, z, 
 #: CG. Numerics only; the largest cluster of the paper-size states measured has 30 links.
 DIRECT_MAX_LINKS = 64
 
+#: the per-cluster Newton projection of the lbfgs method stops when an iteration lowers sum |Psi|^2
+#: by less than this fraction (the floor of an inconsistent linkage; :func:`_project_links_newton`)
+NEWTON_STALL_RTOL = 1e-3
+
 
 @njit(cache=True)
 def _links_factor(links, ell, pk, pm, w_th, a, e, N, Lc, keep):
@@ -464,13 +468,16 @@ def _links_sumsq(Y, theta, links, ell, L):
 
 
 @njit(cache=True)
-def _project_links_newton(Y, theta, links, ell, L, w_th, tol, max_newton, max_cg, starts):
+def _project_links_newton(Y, theta, links, ell, L, w_th, tol, max_newton, max_cg, starts, stall_rtol=0.0):
     """Damped Gauss-Newton projection onto Psi = 0 in the metric M^-1, M = diag(1, 1, w_th) per
     fibre: dq = -M J^T lam with (J M J^T + eps I) lam = Psi (cluster-wise PCG to tol/10,
     eps = 1e-9 for the singular systems of redundant link loops), and the step halved until
     sum |Psi|^2 decreases; repeated until max |Psi| <= tol. Links must be grouped by cluster
-    (``starts`` from :func:`_link_clusters`). Returns (newton iterations, cg iterations,
-    final max |Psi|)."""
+    (``starts`` from :func:`_link_clusters`). With stall_rtol > 0 it also stops when an
+    iteration lowers sum |Psi|^2 by less than that fraction: an inconsistent linkage (a loop
+    whose attachment points admit no exact solution) has a least-squares floor above tol, which
+    Gauss-Newton reaches in a few iterations and then creeps along for all max_newton of them.
+    Returns (newton iterations, cg iterations, final max |Psi|)."""
     nl = links.shape[0]
     m = Y.shape[0]
     psi = np.empty((nl, 2))
@@ -504,6 +511,8 @@ def _project_links_newton(Y, theta, links, ell, L, w_th, tol, max_newton, max_cg
         else:
             break  # no decrease along the Newton direction: give up (the caller checks the error)
         worst = _links_residual(Y, theta, links, ell, L, psi)
+        if stall_rtol > 0.0 and _links_sumsq(Y, theta, links, ell, L) > (1.0 - stall_rtol) * f0:
+            break  # at the floor of an inconsistent linkage (the caller checks the error)
     return newton, cg, worst
 
 
@@ -837,7 +846,8 @@ def _project(X, R, Y, theta, pairs, ell, L, params: Params, nl: NeighbourLists, 
             # Newton-PCG on the clusters that Gauss-Seidel left above the trigger, only them
             idx, sub_starts = _clusters_above(Y, theta, pairs, ell, L, starts, trig)
             nn, cg, _ = _project_links_newton(Y, theta, pairs[idx], ell[idx], L, w_th, tol_l,
-                                              params.solver_projection_iter, params.solver_cg_max_iter, sub_starts)
+                                              params.solver_projection_iter, params.solver_cg_max_iter, sub_starts,
+                                              NEWTON_STALL_RTOL)
             work += nn + cg
             le = _link_errors_max(Y, theta, pairs, ell, L)
         # Newton only when Gauss-Seidel stalls above the tolerance (or, for the start, the trigger):
