@@ -801,6 +801,36 @@ def test_lbfgs_relax_converges_and_is_deterministic(relaxed):
         M.relax(t0, q.replace(solver_method="newton"))
 
 
+def test_lbfgs_memory_is_carried_only_while_the_link_set_stays(relaxed):
+    """The L-BFGS memory kept in the neighbour lists approximates the reduced Hessian on the tangent
+    space of the links it was built with: a growth step with the same links reuses it, a step after a
+    link was broken starts afresh (the same result as a history-free neighbour list)."""
+    import copy
+
+    p, t0, _, _ = relaxed
+    assert t0.n_links >= 2
+    q = p.replace(solver_method="lbfgs", solver_residual_rtol=1e-3)
+    a, ia = M.relax(t0, q.replace(solver_residual_rtol=1e-2))
+    nl = ia.neighbour_lists
+    assert nl.solver_history[1].count > 0
+    g = a.copy()
+    g.R = np.cbrt(g.R**3 + 7e-4)
+
+    def fresh(lists):
+        lists = copy.deepcopy(lists)
+        lists.solver_history, lists.solver_gamma = ((0, 0, b"", b""), ()), 0.0
+        return lists
+
+    same, i_same = M.relax(g, q, copy.deepcopy(nl))
+    same_fresh, i_same_fresh = M.relax(g, q, fresh(nl))
+    assert i_same.iterations > 1 and not same.identical_to(same_fresh)  # the memory was used
+    cut = g.copy()
+    cut.pairs, cut.ell = cut.pairs[1:], cut.ell[1:]
+    cut_warm, i_warm = M.relax(cut, q, copy.deepcopy(nl))
+    cut_fresh, i_fresh = M.relax(cut, q, fresh(nl))
+    assert cut_warm.identical_to(cut_fresh) and i_warm.iterations == i_fresh.iterations
+
+
 # ------------------------------------------------ exact link multipliers and per-cluster projection
 def _rhombus(phi, L=20.0):
     """A closed loop of 4 linked fibres (sides of length 1, links at the vertices, l = +-0.5) with

@@ -480,6 +480,9 @@ def _loop_projected_gradient(c: _Ctx) -> None:
     c.scale_out = max(min(scale, last_scale), last_scale / 2)  # a step length that worked
 
 
+MAX_QN_TRIALS = 16  # trials of one quasi-Newton direction before the scaled gradient replaces it
+
+
 def _loop_lbfgs(c: _Ctx) -> None:
     """L-BFGS on the KKT-reduced gradient r = (contact-reduced g_X, tangent-projected g_Y, g_theta)
     (the residual of :mod:`.stationarity`): direction d = -H r by the two-loop recursion over the
@@ -510,7 +513,11 @@ def _loop_lbfgs(c: _Ctx) -> None:
     """
     p = c.params
     n, m = len(c.X), len(c.Y)
-    key = (n, m)
+    # the memory approximates the reduced Hessian on the tangent space of *these* links: it is
+    # carried to the next relax only while the agents and the link set (pairs and abscissae) stay
+    # the same; a link made or broken between the steps starts a fresh memory (a carried one made
+    # one reconstruction step take 332 iterations and 6601 backtracks instead of 51 and 5)
+    key = (n, m, c.pairs.tobytes(), c.ell.tobytes())
     w_th = p.solver_theta_factor
     Mw = np.concatenate([np.ones(2 * n + 2 * m), np.full(m, w_th)])
     nvar = 2 * n + 3 * m
@@ -564,9 +571,13 @@ def _loop_lbfgs(c: _Ctx) -> None:
                                                       p.solver_cg_max_iter, c.starts, *c.prepared)
                 dth *= w_th
             alpha = 1.0
-            # the quasi-Newton step gets 8 halvings, then the scaled gradient takes over (attempt 1)
-            alpha_min = p.solver_min_step_factor if (attempt == 1 or not hist.count) else 2.0**-8
-            while alpha >= alpha_min:
+            # the quasi-Newton step gets 8 halvings (and at most MAX_QN_TRIALS trials, the per-cluster
+            # shortenings included), then the scaled gradient takes over (attempt 1)
+            quasi_newton = attempt == 0 and hist.count > 0
+            alpha_min = 2.0**-8 if quasi_newton else p.solver_min_step_factor
+            trials = 0
+            while alpha >= alpha_min and not (quasi_newton and trials >= MAX_QN_TRIALS):
+                trials += 1
                 if linked:  # uniform per cluster: D d stays tangent
                     _scale_fibre_steps(dY, dth, fc, cf, sdY, sdth)
                     ok, trial = _try(c, dX, sdY, sdth, alpha, alpha)
