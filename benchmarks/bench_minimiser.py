@@ -3,7 +3,8 @@
     python benchmarks/bench_minimiser.py [--steps 12] [--refs 3] [--protocols] [--scale16]
 
 1. States: a paper-size homeostasis (regular tissue, seed 1) and the first 6 t_ref of a
-   reconstruction (nu_f* 2, P_f 0.5, as ``bench_protocols.py``), default minimiser; the relax inputs
+   reconstruction (nu_f* 2, P_f 0.5, as ``bench_protocols.py``), model version 2's minimiser (projected
+   gradient, energy stall: the states the issue was measured on; the same random streams); the relax inputs
    at the end of the homeostasis and at t = 5 t_ref (cached in benchmarks/out/minimiser_states.pkl).
 2. Each state is relaxed to a stationary point (L-BFGS to residual 1e-3, not timed); then, for each
    method x tolerance, 10 growth steps (R^3 += 7e-4, one time step of cell growth) along the method's
@@ -42,13 +43,13 @@ from ecmfate.params import Params  # noqa: E402
 OUT = Path(__file__).parent / "out"
 
 CONFIGS = [  # (label, overrides)
-    ("projected_gradient, energy rtol 1e-4 (default)",
+    ("projected_gradient, energy rtol 1e-4 (model version 2's default)",
      dict(solver_method="projected_gradient", solver_energy_rtol=1e-4)),
     ("projected_gradient, residual 0.01",
      dict(solver_method="projected_gradient", solver_energy_rtol=0.0, solver_energy_atol=0.0,
           solver_residual_rtol=0.01, solver_max_iter=2000)),
     ("lbfgs, residual 0.03", dict(solver_method="lbfgs", solver_residual_rtol=0.03)),
-    ("lbfgs, residual 0.01", dict(solver_method="lbfgs", solver_residual_rtol=0.01)),
+    ("lbfgs, residual 0.01 (default)", dict(solver_method="lbfgs", solver_residual_rtol=0.01)),
     ("lbfgs, residual 0.003", dict(solver_method="lbfgs", solver_residual_rtol=0.003)),
 ]
 TIGHT = dict(solver_method="lbfgs", solver_residual_rtol=1e-4, solver_max_iter=3000)
@@ -114,7 +115,7 @@ def run_protocols(p: Params, steps: int, label: str) -> tuple[list[str], dict]:
 
 
 def capture(p: Params, steps: int) -> dict:
-    """States at the end of the homeostasis and at t = 5 t_ref of a reconstruction (default minimiser,
+    """States at the end of the homeostasis and at t = 5 t_ref of a reconstruction (projected gradient,
     seed 1, nu_f* 2, P_f 0.5): the relax inputs of ``steps`` consecutive steps there (cached in
     benchmarks/out/minimiser_states.pkl)."""
     path = OUT / "minimiser_states.pkl"
@@ -123,8 +124,8 @@ def capture(p: Params, steps: int) -> dict:
             got = pickle.load(f)
         if len(got["homeostasis"]) >= steps:
             return got
-    q = p.replace(t_reconstruction=6.0)
-    got = run_protocols(q, steps, "default")[1]
+    q = p.replace(t_reconstruction=6.0, **CONFIGS[0][1])
+    got = run_protocols(q, steps, "projected_gradient")[1]
     got = {"homeostasis": got["homeostasis (end)"], "reconstruction": got["reconstruction (t = 5)"]}
     OUT.mkdir(exist_ok=True)
     with open(path, "wb") as f:
@@ -228,7 +229,8 @@ def main(argv=None) -> int:
         text += ["| minimiser | run | wall (s) | in relax (s) | ms per step (median) | iterations (median) | "
                  "residual median / 99th percentile | final cells / fibres / links |",
                  "|---|---|---|---|---|---|---|---|"]
-        for label, over in (("projected_gradient (default)", {}), ("lbfgs, residual 0.01", CONFIGS[3][1])):
+        for label, over in (("projected_gradient (model version 2)", CONFIGS[0][1]),
+                            ("lbfgs, residual 0.01 (default)", {})):
             text += run_protocols(p.replace(**over), a.steps, label)[0]
     if a.scale16:
         text += bench_scale16(p, [("lbfgs, residual 0.01", CONFIGS[3][1])]) + [""]

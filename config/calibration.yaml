@@ -19,12 +19,14 @@
 # Jobs: 4250 core-s (logs/benchmarks/calibration/); one variant x one seed costs 60-100 core-s with the
 # cap, ~250 core-s without it (no_cap: ~700 cells, 3.4x slower reconstructions) and ~330 core-s with
 # lbfgs (the dynamic tissue's runs are 5-10x slower with it). Results and the choice they led to:
-# docs/model.md §6.5.
+# docs/model.md §6.5. Those runs used model version 2, whose default minimiser was the projected
+# gradient (now the `projected_gradient` variant); with model version 3's default (lbfgs) every variant
+# costs about as much as the old lbfgs variant, ~4x the times above (an estimate, not re-measured).
 
 calibration:
   seeds: [1, 2, 3]
   screen: true          # true: every variant runs seeds[0] only, except the `confirm` variants
-  confirm: [baseline, no_cap, smooth_4, smooth_8, smooth_4_N19, lbfgs]   # the screen's best (docs/model.md §6.5), and lbfgs
+  confirm: [baseline, no_cap, smooth_4, smooth_8, smooth_4_N19, projected_gradient]   # the screen's best (docs/model.md §6.5), and the old minimiser
   region: wound         # region of the quantifiers in the summary (wound | domain)
   base: {}              # overrides shared by every variant
 
@@ -74,11 +76,14 @@ calibration:
     # --- the homeostasis protocol
     hom_80:   {set: {t_homeostasis: 80.0}, note: "homeostasis twice as long"}
     seeded:   {set: {homeostasis_start: seeded}, note: "N_a cells present from t = 0 and growing"}
-    # --- the minimiser's convergence
-    energy_rtol_1e5: {set: {solver_energy_rtol: 1.0e-5}, note: "energy-stall test 10x tighter"}
-    # the converged minimiser (issue 12): L-BFGS to a relative KKT residual <= 0.01 at every step
-    # (the default stops on the energy decrease at a residual of ~0.1-0.5; docs/performance.md)
-    lbfgs:    {set: {solver_method: lbfgs}, note: "L-BFGS to a KKT residual of 0.01 at every step"}
+    # --- the minimiser's convergence. Model version 3's default (baseline) is the converged minimiser
+    #     (issue 12): L-BFGS to a relative KKT residual <= 0.01 at every step. The two variants below
+    #     are model version 2's minimiser, the projected gradient stopped on the energy decrease (at a
+    #     residual of ~0.1-0.5; docs/performance.md), and the same with a 10x tighter stall test.
+    projected_gradient: {set: {solver_method: projected_gradient},
+                         note: "model version 2's minimiser: projected gradient, energy-stall stop 1e-4"}
+    energy_rtol_1e5: {set: {solver_method: projected_gradient, solver_energy_rtol: 1.0e-5},
+                      note: "projected gradient, energy-stall test 10x tighter"}
     # (lbfgs without the population cap is not in the study: its ~700-cell homeostasis alone ran
     #  > 7 min per job and was stopped)
     # --- mechanics

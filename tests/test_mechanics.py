@@ -282,10 +282,12 @@ def test_constraint_violations_and_projection(params):
 # ---------------------------------------------------------------------------------- relax
 @pytest.fixture(scope="module")
 def relaxed(params):
-    """A relaxed state: smaller tissue (side 10, 60 fibres, 4 cells) relaxed to stationarity."""
+    """A relaxed state: smaller tissue (side 10, 60 fibres, 6 cells) relaxed to stationarity (with 4
+    cells the converged minimum leaves the cells clear of every fibre, and the perturbation tests
+    below would perturb nothing)."""
     p = Params(domain_area=100.0, n_fibers=60, N_omega=100, solver_max_iter=3000, solver_energy_rtol=1e-8,
                solver_residual_rtol=1e-4)
-    t = random_tissue(p, seed=3, n_cells=4)
+    t = random_tissue(p, seed=3, n_cells=6)
     out, info = M.relax(t, p)
     return p, t, out, info
 
@@ -316,8 +318,8 @@ def test_relax_from_perturbed_feasible_state(relaxed):
     linked = np.zeros(t.n_fibers, bool)
     linked[t.pairs.ravel()] = True
     free = np.flatnonzero(~linked)
-    pert.Y[free] += rng.normal(0, 1e-2, (len(free), 2))
-    pert.theta[free] += rng.normal(0, 1e-2, len(free))
+    pert.Y[free] += rng.normal(0, 3e-2, (len(free), 2))  # at the converged minimum many free fibres sit
+    pert.theta[free] += rng.normal(0, 3e-2, len(free))     # just clear of every support: move them into some
     ov, le = M.constraint_violations(pert, p)
     assert ov <= p.solver_projection_tol_factor * p.overlap_tol and le <= p.solver_projection_trigger * p.link_tol
     out, info = M.relax(pert, p)

@@ -15,7 +15,9 @@ except PackageNotFoundError:  # running from a source tree without installation
 #: the simulation rules as a ``params:`` value so that such a change reruns them.
 #: 2: insemination by exact thinning, half-shell pair order, idempotent wrapping, psi without
 #: scipy, random streams no longer keyed on quantifier settings (same model, other random draws).
-MODEL_VERSION = "2"
+#: 3: the converged minimiser (solver_method = "lbfgs", KKT residual <= 0.01 at every step) is the
+#: default (issue 12).
+MODEL_VERSION = "3"
 
 from .params import ParameterError, Params  # noqa: E402
 from .state import Tissue  # noqa: E402

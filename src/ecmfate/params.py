@@ -118,11 +118,12 @@ class Params:
                                "tangent space of the link constraints", "pure numerics")
     solver_cg_max_iter: int = _d(1000, "cap on CG iterations per linear solve of the link projections",
                                  "pure numerics (safety)")
-    solver_method: str = _d("projected_gradient", "minimiser of relax: 'projected_gradient' (reference) or "
-                            "'lbfgs' (limited-memory BFGS on the KKT-reduced gradient with exact per-cluster "
-                            "link multipliers, per-cluster step control and a Lagrangian-merit Armijo test; "
-                            "stops at solver_residual_rtol)",
-                            "pure numerics (issue 12); see docs/performance.md for the measured trade-off")
+    solver_method: str = _d("lbfgs", "minimiser of relax: 'lbfgs' (limited-memory BFGS on the KKT-reduced "
+                            "gradient with exact per-cluster link multipliers, per-cluster step control and a "
+                            "Lagrangian-merit Armijo test; stops at solver_residual_rtol) or 'projected_gradient' "
+                            "(the reference method; model version 2's default, which stops on an energy stall)",
+                            "pure numerics (issue 12): the paper's agents sit at the constrained minimum, which "
+                            "only 'lbfgs' reaches at an affordable cost; docs/performance.md")
     solver_residual_rtol: float = _d(0.01, "stop when the relative KKT residual |reduced grad W_delta|_M / "
                                      "|grad W_delta|_M is below this (ecmfate.mechanics.stationarity)",
                                      "issue 12 target: stationarity to 1 % of the gradient norm; the "

@@ -36,15 +36,15 @@ class RelaxError(RuntimeError):
 class RelaxInfo:
     """Outcome of :func:`relax`.
 
-    ``converged`` is True when the energy stalled (decrease of an accepted step below
-    solver_energy_rtol |W| + solver_energy_atol) or no step length decreased it, before
-    solver_max_iter iterations. The constraint tolerances hold in every returned state
+    ``converged`` is True when the stopping test held before solver_max_iter iterations: for
+    ``solver_method = "lbfgs"`` (the default; or solver_energy_rtol = 0) the residual <=
+    solver_residual_rtol, for the projected gradient the energy stall (decrease of an accepted step
+    below solver_energy_rtol |W| + solver_energy_atol); for both, also when no step length lowers the
+    merit. The constraint tolerances hold in every returned state
     (otherwise :class:`RelaxError` is raised). ``projection_work`` counts Gauss-Seidel sweeps
     plus Newton/CG iterations of the projections, ``cg_iterations`` the CG iterations of the
     tangent-space projections of the gradient. ``residual`` is the relative KKT residual of the
-    returned state (:mod:`.stationarity`; the time series' ``relax_residual``); with
-    ``solver_method = "lbfgs"`` (or solver_energy_rtol = 0) ``converged`` also means residual <=
-    solver_residual_rtol."""
+    returned state (:mod:`.stationarity`; the time series' ``relax_residual``)."""
 
     iterations: int
     energy_start: float
@@ -200,9 +200,12 @@ def relax(tissue: Tissue, params: Params, nl: NeighbourLists | None = None) -> t
 
         (C, F) = argmin_{Phi <= 0, Psi = 0} W(C, F).
 
-    Projected gradient with Armijo backtracking on W_delta, the energy with its kinks at the
-    support boundaries rounded over solver_kink_smoothing (see :func:`_term`). One iteration,
-    from a feasible z:
+    The default, ``solver_method = "lbfgs"``, takes L-BFGS directions on the KKT-reduced gradient
+    (see :func:`_loop_lbfgs`), stops when the relative KKT residual <= solver_residual_rtol and
+    returns its last iterate. The reference method, ``solver_method = "projected_gradient"``
+    (model version 2's default), is described here; both share the trial step, its projection and
+    the Armijo test on W_delta, the energy with its kinks at the support boundaries rounded over
+    solver_kink_smoothing (see :func:`_term`). One projected-gradient iteration, from a feasible z:
 
     1. g = grad W_delta(z); its component along the link constraints is removed,
        g_T = g - J^T mu with (J M J^T) mu = J M g (PCG from the previous mu), so that the step
@@ -228,10 +231,7 @@ def relax(tissue: Tissue, params: Params, nl: NeighbourLists | None = None) -> t
     grad W_delta + J_Psi^T mu + sum lambda_ij grad Phi_ij = 0 with lambda_ij >= 0 on touching
     cells only.
 
-    This is ``solver_method = "projected_gradient"`` (the default and reference). With
-    ``solver_method = "lbfgs"`` the direction is the L-BFGS one on the KKT-reduced gradient (see
-    :func:`_loop_lbfgs`), the stop is the relative KKT residual <= solver_residual_rtol, and the last
-    iterate is returned. Both record that residual in ``info.residual``.
+    Both methods record the relative KKT residual of the returned state in ``info.residual``.
 
     The cell-fibre strengths ``tissue.W_cell`` stay frozen; if any is NaN all are computed by
     :func:`cell_fiber_strength` first (and returned in the new tissue). ``nl`` (optional) is
