@@ -11,7 +11,9 @@
    own path, lists and warm start carried as in the protocols: median ms per step (first step left
    out), median iterations, median / largest relative KKT residual (``RelaxInfo.residual``), and the
    largest relative excess of the exact energy over a very tight relax (L-BFGS to residual 1e-4)
-   from the same input, over the first ``--refs`` steps.
+   from the same input, over the first ``--refs`` steps; and over the very tight relax continued
+   from the step's own output (what the step left of the descent in its own basin: on this glassy
+   landscape the tight relax from the input may end in another local minimum, docs/performance.md).
 3. ``--protocols``: both minimisers through a whole homeostasis and an 80 t_ref reconstruction.
 4. ``--scale16``: growth steps on the 1x and 16x states of bench_mechanics (tiled and fresh random)
    with L-BFGS at residual 0.01, and the cost ratio.
@@ -139,14 +141,15 @@ def bench_steps(p: Params, states: dict, refs: int, steps: int = 10) -> list[str
     and warm start carried; the first ``refs`` step inputs also relaxed very tightly (the reference
     energy)."""
     lines = ["| state | method, stopping test | ms per step (median) | iterations (median) | residual median / max "
-             "| energy above the tight relax (max, %) |", "|---|---|---|---|---|---|"]
+             "| energy above the tight relax (max, %) | energy above its own tight continuation (max, %) |",
+             "|---|---|---|---|---|---|---|"]
     prep = p.replace(solver_method="lbfgs", solver_residual_rtol=1e-3, solver_max_iter=5000)
     for name, sts in states.items():
         s0, info0 = mechanics.relax(sts[-1], prep)
         print(f"{name}: prepared, residual {info0.residual:.2g}, {info0.iterations} iterations", flush=True)
         for label, over in CONFIGS:
             q = p.replace(**over)
-            nl, times, res, its, exc, tight_res = None, [], [], [], [], []
+            nl, times, res, its, exc, tight_res, own = None, [], [], [], [], [], []
             cur = mechanics.relax(s0, q)[0]
             for k in range(steps):  # growth steps along the method's own path
                 g = cur.copy()
@@ -157,14 +160,17 @@ def bench_steps(p: Params, states: dict, refs: int, steps: int = 10) -> list[str
                 nl = info.neighbour_lists
                 res.append(info.residual)
                 its.append(info.iterations)
-                if k < refs:  # the same input relaxed very tightly
+                if k < refs:  # the same input relaxed very tightly, and this step's output too
                     ti = mechanics.relax(g, p.replace(**TIGHT))[1]
                     Et = ti.energy
                     tight_res.append(ti.residual)
                     exc.append((info.energy - Et) / abs(Et))
+                    Ec = mechanics.relax(cur, p.replace(**TIGHT))[1].energy
+                    own.append((info.energy - Ec) / abs(Ec))
             lines.append(f"| {name} | {label} | {1e3 * statistics.median(times[1:]):.2f} | "
                          f"{statistics.median(its[1:]):.0f} | "
-                         f"{statistics.median(res):.4f} / {max(res):.4f} | {100 * max(exc):+.3f} |")
+                         f"{statistics.median(res):.4f} / {max(res):.4f} | {100 * max(exc):+.3f} | "
+                         f"{100 * max(own):+.3f} |")
             print(f"   (tight references reached residuals {max(tight_res):.2g} or less)", flush=True)
             print(lines[-1], flush=True)
     return lines
