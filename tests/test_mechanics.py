@@ -619,7 +619,6 @@ def test_drift_matches_reference():
     assert _drift(X, X, Y, Y, np.zeros(0), L) == (0.0, 0.0, 0.0)
 
 
-
 def test_trial_step_and_directional_match_reference():
     rng = np.random.default_rng(31)
     L, n, m = 6.0, 9, 20
@@ -698,7 +697,6 @@ def test_links_residual_and_newton_match_reference(params):
             assert worst <= 1e-10 and rworst <= 1e-10
 
 
-
 def test_newton_stall_exit_on_an_inconsistent_loop():
     """Three fibres linked in a triangle whose attachment distances (0.1, 0.1, 0.5 along the rods)
     violate the triangle inequality: no configuration satisfies Psi = 0. Without the stall exit the
@@ -727,6 +725,7 @@ def test_newton_stall_exit_on_an_inconsistent_loop():
         else:
             assert w0 > 0.1 and n0 == 200  # the floor: |Psi| stays large, every iteration is spent
             assert n1 <= 10 and f1 <= (1 + 1e-4) * f0 and abs(w1 - w0) <= 1e-4 * w0
+
 
 # ------------------------------------------------------------------ the stopping test (KKT residual)
 def test_stationarity_twin_hand_cases(params):
@@ -831,6 +830,29 @@ def test_lbfgs_memory_is_carried_only_while_the_link_set_stays(relaxed):
     cut_warm, i_warm = M.relax(cut, q, copy.deepcopy(nl))
     cut_fresh, i_fresh = M.relax(cut, q, fresh(nl))
     assert cut_warm.identical_to(cut_fresh) and i_warm.iterations == i_fresh.iterations
+
+
+def test_lbfgs_falls_back_to_the_gradient_when_a_direction_runs_out_of_trials(relaxed, monkeypatch):
+    """With MAX_QN_TRIALS = 1 every quasi-Newton direction that fails its first trial is replaced
+    by the scaled gradient (memory cleared): the warm growth step still reaches the residual it
+    reports, within the constraint tolerances, and takes another path than with the usual bound."""
+    import copy
+
+    from ecmfate.mechanics import minimiser
+
+    p, t0, _, _ = relaxed
+    q = p.replace(solver_method="lbfgs", solver_residual_rtol=1e-3)
+    a, ia = M.relax(t0, q.replace(solver_residual_rtol=1e-2))
+    g = a.copy()
+    g.R = np.cbrt(g.R**3 + 7e-4)
+    usual, i_usual = M.relax(g, q, copy.deepcopy(ia.neighbour_lists))
+    monkeypatch.setattr(minimiser, "MAX_QN_TRIALS", 1)
+    out, info = M.relax(g, q, copy.deepcopy(ia.neighbour_lists))
+    assert info.converged and info.residual <= 1e-3
+    assert M.stationarity_residual(out, q) <= 1e-3 * (1 + 0.05)
+    ov, le = M.constraint_violations(out, q)
+    assert ov <= q.overlap_tol and le <= q.link_tol
+    assert i_usual.backtracks > 0 and not out.identical_to(usual)  # the bound was reached and acted
 
 
 # ------------------------------------------------ exact link multipliers and per-cluster projection

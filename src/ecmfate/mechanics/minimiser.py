@@ -490,9 +490,10 @@ def _loop_lbfgs(c: _Ctx) -> None:
     only when s.y > 0, initial matrix H0 = gamma M with gamma = s.y / y.M y (first step: the
     warm-started projected-gradient step tau). Trial z' = P(z + alpha D d) with alpha = 1, 1/2, ...,
     every displacement capped at solver_max_step; a line search that fails within 8 halvings (or
-    MAX_QN_TRIALS trials) restarts once from the scaled gradient (memory cleared). Stops when the relative residual <=
-    solver_residual_rtol, when no step lowers the merit, or after solver_max_iter iterations. The
-    memory is kept in ``nl`` as the warm start of the next relax (same agents and link set).
+    MAX_QN_TRIALS trials) restarts once from the scaled gradient (memory cleared). Stops when the
+    relative residual <= solver_residual_rtol, when no step lowers the merit, or after
+    solver_max_iter iterations. The memory is kept in ``nl`` as the warm start of the next relax
+    (same agents and link set).
 
     Three things make it converge on the linked networks of a reconstruction, where the plain
     method stalled (docs/performance.md, issue 12):
