@@ -419,7 +419,7 @@ def test_relax_translation_invariance(params, relaxed):
     p, _, eq, _ = relaxed
     p = p.replace(solver_energy_atol=0.0)
     pert = eq.copy()
-    pert.R *= 1.005
+    pert.R *= 1.02
     pert.X += np.random.default_rng(3).normal(0, 1e-3, pert.X.shape)
     shift = np.array([-0.4 * eq.box_length, 0.5 * eq.box_length + 0.01])
     a, ia = M.relax(pert, p)
@@ -844,7 +844,7 @@ def test_lbfgs_falls_back_to_the_gradient_when_a_direction_runs_out_of_trials(re
     q = p.replace(solver_method="lbfgs", solver_residual_rtol=1e-3)
     a, ia = M.relax(t0, q.replace(solver_residual_rtol=1e-2))
     g = a.copy()
-    g.R = np.cbrt(g.R**3 + 7e-4)
+    g.R = np.cbrt(g.R**3 + 5e-3)  # enough growth that the usual warm step backtracks once
     usual, i_usual = M.relax(g, q, copy.deepcopy(ia.neighbour_lists))
     monkeypatch.setattr(minimiser, "MAX_QN_TRIALS", 1)
     out, info = M.relax(g, q, copy.deepcopy(ia.neighbour_lists))
@@ -1007,3 +1007,29 @@ def test_lbfgs_step_helpers_match_numpy():
     f = np.where(fc >= 0, cf[np.maximum(fc, 0)], 1.0)
     np.testing.assert_array_equal(oY, dY * f[:, None])
     np.testing.assert_array_equal(oth, dth * f)
+
+
+def test_lbfgs_projects_clusters_parked_below_the_trigger_back_to_the_target(relaxed):
+    """Hysteresis of the link projection (model version 4): after an accepted step, a link cluster
+    whose error lies between solver_link_restore_factor x trigger and the trigger is projected back
+    to the target (the move counted in ``link_restorations``); with the factor 0 it stays where it
+    is, and a full relax reaches its residual either way, within the constraints."""
+    p, _, t, _ = relaxed
+    q = p.replace(solver_method="lbfgs", solver_residual_rtol=1e-6, solver_max_iter=1)
+    trigger = q.solver_projection_trigger * q.link_tol * q.L_f
+    k = int(t.pairs[0, 0])
+    parked = t.copy()
+    parked.Y[k] += [0.8 * trigger, 0.0]  # every link of fibre k now has an error of about 0.8 trigger
+    _, le = M.constraint_violations(parked, q)
+    assert 0.7 * q.solver_projection_trigger * q.link_tol < le < q.solver_projection_trigger * q.link_tol
+    one, i_one = M.relax(parked, q)
+    assert i_one.link_restorations == 1
+    assert i_one.max_link_error <= q.solver_link_restore_factor * q.solver_projection_trigger * q.link_tol
+    assert i_one.energy == pytest.approx(M.energy(one, q), rel=1e-12)  # the restored state's energy
+    off, i_off = M.relax(parked, q.replace(solver_link_restore_factor=0.0))
+    assert i_off.link_restorations == 0 and i_off.max_link_error > 0.7 * q.solver_projection_trigger * q.link_tol
+    for factor in (0.5, 0.0):
+        full = q.replace(solver_residual_rtol=1e-2, solver_max_iter=400, solver_link_restore_factor=factor)
+        out, info = M.relax(parked, full)
+        assert info.converged and info.residual <= 1e-2
+        assert info.max_link_error <= full.link_tol and info.max_overlap <= full.overlap_tol

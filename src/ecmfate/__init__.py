@@ -17,7 +17,7 @@ except PackageNotFoundError:  # running from a source tree without installation
 #: scipy, random streams no longer keyed on quantifier settings (same model, other random draws).
 #: 3: the converged minimiser (solver_method = "lbfgs", KKT residual <= 0.01 at every step) is the
 #: default (issue 12).
-MODEL_VERSION = "3"
+MODEL_VERSION = "4"
 
 from .params import ParameterError, Params  # noqa: E402
 from .state import Tissue  # noqa: E402

@@ -43,8 +43,10 @@ class RelaxInfo:
     merit. The constraint tolerances hold in every returned state
     (otherwise :class:`RelaxError` is raised). ``projection_work`` counts Gauss-Seidel sweeps
     plus Newton/CG iterations of the projections, ``cg_iterations`` the CG iterations of the
-    tangent-space projections of the gradient. ``residual`` is the relative KKT residual of the
-    returned state (:mod:`.stationarity`; the time series' ``relax_residual``)."""
+    tangent-space projections of the gradient, ``link_restorations`` the accepted steps after which
+    link clusters were projected back to the target (``lbfgs``: :func:`_restore_links`).
+    ``residual`` is the relative KKT residual of the returned state (:mod:`.stationarity`; the time
+    series' ``relax_residual``)."""
 
     iterations: int
     energy_start: float
@@ -59,6 +61,7 @@ class RelaxInfo:
     step_scale: float = 1.0
     energy_smoothed: float = float("nan")
     residual: float = float("nan")
+    link_restorations: int = 0
     neighbour_lists: NeighbourLists | None = field(default=None, repr=False, compare=False)
 
 
@@ -309,7 +312,7 @@ def relax(tissue: Tissue, params: Params, nl: NeighbourLists | None = None) -> t
                      max_link_error=le, neighbour_rebuilds=nl.rebuilds - rebuilds0, converged=ctx.converged,
                      backtracks=ctx.backtracks, projection_work=ctx.work, cg_iterations=ctx.cg_total,
                      step_scale=ctx.scale, energy_smoothed=best[5], residual=float(ctx.rho_best),
-                     neighbour_lists=nl)
+                     link_restorations=ctx.restorations, neighbour_lists=nl)
     return t, info
 
 
@@ -343,6 +346,7 @@ class _Ctx:
     iterations: int = 0
     backtracks: int = 0
     cg_total: int = 0
+    restorations: int = 0
     converged: bool = False
     rho_best: float | None = None
     rho_cur: float | None = None
@@ -480,6 +484,39 @@ def _loop_projected_gradient(c: _Ctx) -> None:
     c.scale_out = max(min(scale, last_scale), last_scale / 2)  # a step length that worked
 
 
+def _restore_links(c: _Ctx, cerr: np.ndarray) -> bool:
+    """Hysteresis of the link projection, after an accepted step: project the link clusters whose
+    max |Psi| exceeds solver_link_restore_factor times the trigger back to the target, and move there
+    (energy and gradient re-evaluated; no Armijo test: the move is a restoration of Psi = 0 along
+    the constraint normals, to first order free in the Lagrangian merit W_delta - mu.Psi).
+
+    Without it a cluster can sit just below the trigger: every trial then crosses it, is projected
+    (Newton, for a nearly degenerate loop a large move) down to the target and fails the Armijo
+    test, so that the step control only shrinks that cluster's step (one reconstruction step took
+    400 iterations and 8927 backtracks; docs/performance.md). Returns True if it moved; a
+    restoration that leaves any iterate target unmet, or a non-finite energy, is discarded."""
+    p = c.params
+    _cluster_link_errors(c.Y, c.th, c.pairs, c.ell, c.L, c.starts, cerr)
+    if not cerr.max() > p.solver_link_restore_factor * c.le_ok * p.L_f:
+        return False
+    X, Y, th = c.X.copy(), c.Y.copy(), c.th.copy()
+    w_, ov, le = _project(X, c.R, Y, th, c.pairs, c.ell, c.L, p, c.nl, c.starts, per_cluster=True,
+                          trigger_factor=p.solver_link_restore_factor)
+    c.work += w_
+    if ov > c.ov_ok or le > c.le_ok:
+        return False
+    out, gX, gY, gth = _eval(X, c.R, Y, th, c.Wk, c.pairs, c.L, p, c.nl, True, p.solver_kink_smoothing)
+    if not (math.isfinite(float(out[4])) and _finite(X, Y, th)):
+        return False
+    c.X, c.Y, c.th, c.gX, c.gY, c.gth = X, Y, th, gX, gY, gth
+    c.E = float(out[4])
+    c.E_exact = float(out[0] + out[1] + out[2])
+    c.rho_cur = None
+    c.best_is_current = False
+    c.restorations += 1
+    return True
+
+
 MAX_QN_TRIALS = 16  # trials of one quasi-Newton direction before the scaled gradient replaces it
 
 
@@ -510,15 +547,22 @@ def _loop_lbfgs(c: _Ctx) -> None:
       projection sweeps (and, where they stall, Newton-projects) only the clusters above the trigger;
     * **Lagrangian merit** W_delta - mu.Psi in the Armijo test (mu of the current iterate): a link
       error left within the target is worth mu.Psi of energy, and a projection back to Psi = 0 is
-      not charged for it.
+      not charged for it;
+    * **hysteresis of the link projection** (model version 4): after each accepted step the clusters
+      above solver_link_restore_factor times the trigger are projected back to the target
+      (:func:`_restore_links`), so that no cluster stays parked just below the trigger, where every
+      trial crossed it and failed. The pair (s, y) of the memory spans the whole move, restoration
+      included.
     """
     p = c.params
     n, m = len(c.X), len(c.Y)
     # the memory approximates the reduced Hessian on the tangent space of *these* links: it is
     # carried to the next relax only while the agents and the link set (pairs and abscissae) stay
     # the same; a link made or broken between the steps starts a fresh memory (a carried one made
-    # one reconstruction step take 332 iterations and 6601 backtracks instead of 51 and 5)
-    key = (n, m, c.pairs.tobytes(), c.ell.tobytes())
+    # one reconstruction step take 332 iterations and 6601 backtracks instead of 51 and 5). The
+    # abscissae enter as |l|: canonicalisation turns a fibre whose theta leaves [-pi/2, pi/2) by pi
+    # and flips the sign of its l, the same configuration, on which the memory stays valid
+    key = (n, m, c.pairs.tobytes(), np.abs(c.ell).tobytes())
     w_th = p.solver_theta_factor
     Mw = np.concatenate([np.ones(2 * n + 2 * m), np.full(m, w_th)])
     nvar = 2 * n + 3 * m
@@ -604,10 +648,13 @@ def _loop_lbfgs(c: _Ctx) -> None:
             break
         if linked:
             cf = np.minimum(1.0, np.maximum(2.0 * cf, 1e-3))
-        s_prev = np.empty(nvar)
-        _step_vector(c.X, c.Y, c.th, trial[0], trial[1], trial[2], L, s_prev)
-        r_prev = r
+        X0, Y0, th0 = c.X, c.Y, c.th
         _accept(c, trial)
+        if linked and p.solver_link_restore_factor > 0.0:
+            _restore_links(c, cerr)
+        s_prev = np.empty(nvar)  # the step actually taken, the link restoration included
+        _step_vector(X0, Y0, th0, c.X, c.Y, c.th, L, s_prev)
+        r_prev = r
     # the stationary point of W_delta is the result (not the lowest exact W met on the way: that
     # iterate may be far from stationary; the two differ by at most W~ delta / (4 g) per shell term)
     c.best = (c.X.copy(), c.Y.copy(), c.th.copy(), 0.0, 0.0, c.E)
