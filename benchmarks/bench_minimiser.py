@@ -1,6 +1,6 @@
 """Benchmark of the minimisers of ``mechanics.relax`` (issue 12) at paper size, one core.
 
-    python benchmarks/bench_minimiser.py [--steps 12] [--refs 3] [--protocols] [--scale16]
+    python benchmarks/bench_minimiser.py [--steps 12] [--refs 3] [--protocols] [--inputs] [--scale16]
 
 1. States: a paper-size homeostasis (regular tissue, seed 1) and the first 6 t_ref of a
    reconstruction (nu_f* 2, P_f 0.5, as ``bench_protocols.py``), model version 2's minimiser (projected
@@ -15,7 +15,9 @@
    from the step's own output (what the step left of the descent in its own basin: on this glassy
    landscape the tight relax from the input may end in another local minimum, docs/performance.md).
 3. ``--protocols``: both minimisers through a whole homeostasis and an 80 t_ref reconstruction.
-4. ``--scale16``: growth steps on the 1x and 16x states of bench_mechanics (tiled and fresh random)
+4. ``--inputs``: the default minimiser from every cached input (3 growth steps each): the energy
+   excess depends on the start on this glassy landscape, so this gives its distribution.
+5. ``--scale16``: growth steps on the 1x and 16x states of bench_mechanics (tiled and fresh random)
    with L-BFGS at residual 0.01, and the cost ratio.
 
 Wall clock on one core (numba kernels are serial); the machine may be shared: medians.
@@ -176,6 +178,50 @@ def bench_steps(p: Params, states: dict, refs: int, steps: int = 10) -> list[str
     return lines
 
 
+def bench_inputs(p: Params, states: dict, steps: int = 3) -> list[str]:
+    """The default minimiser from *every* cached relax input, not only the last: each input relaxed
+    to a stationary point (L-BFGS, residual 1e-3, not timed), then ``steps`` growth steps, each
+    compared with the very tight relax from its input and with the one continued from its output.
+    On this glassy landscape the excess depends on the start (which local minimum, how much creep
+    is left), so one input is one sample: the table gives each input's worst step and a summary."""
+    lines = ["| state | input | ms per step (median) | iterations (median) | residual max "
+             "| above the tight relax (max, %) | above its own tight continuation (max, %) |",
+             "|---|---|---|---|---|---|---|"]
+    prep = p.replace(solver_method="lbfgs", solver_residual_rtol=1e-3, solver_max_iter=5000)
+    tight = p.replace(**TIGHT)
+    summary = []
+    for name, sts in states.items():
+        exc_all, own_all = [], []
+        for i, st in enumerate(sts):
+            cur = mechanics.relax(mechanics.relax(st, prep)[0], p)[0]
+            nl, times, its, res, exc, own = None, [], [], [], [], []
+            for _ in range(steps):
+                g = cur.copy()
+                g.R = np.cbrt(g.R**3 + 7e-4)
+                t0 = time.perf_counter()
+                cur, info = mechanics.relax(g, p, nl)
+                times.append(time.perf_counter() - t0)
+                nl = info.neighbour_lists
+                its.append(info.iterations)
+                res.append(info.residual)
+                Et = mechanics.relax(g, tight)[1].energy
+                Ec = mechanics.relax(cur, tight)[1].energy
+                exc.append((info.energy - Et) / abs(Et))
+                own.append((info.energy - Ec) / abs(Ec))
+            exc_all += exc
+            own_all += own
+            lines.append(f"| {name} | {i} | {1e3 * statistics.median(times):.2f} | {statistics.median(its):.0f} | "
+                         f"{max(res):.4f} | {100 * max(exc):+.3f} | {100 * max(own):+.3f} |")
+            print(lines[-1], flush=True)
+        ex, ow = np.array(exc_all), np.array(own_all)
+        summary.append(f"- {name}: {len(ex)} steps from {len(sts)} inputs; above the tight relax from the "
+                       f"input: median {100 * np.median(ex):+.3f} %, max {100 * ex.max():+.3f} %, "
+                       f"{100 * np.mean(ex <= 1e-3):.0f} % of the steps within 0.1 %; above the own "
+                       f"continuation: median {100 * np.median(ow):+.3f} %, max {100 * ow.max():+.3f} %, "
+                       f"{100 * np.mean(ow <= 1e-3):.0f} % within 0.1 %")
+    return lines + [""] + summary
+
+
 def bench_scale16(p: Params, methods) -> list[str]:
     """Growth steps on the 1x state of bench_mechanics and on its 4 x 4 tiled copy (the same local
     structure at 16x the area: both follow nearly the same path, so the iteration counts match and the
@@ -224,6 +270,8 @@ def main(argv=None) -> int:
     ap.add_argument("--refs", type=int, default=3)
     ap.add_argument("--protocols", action="store_true", help="also run both minimisers through the protocols")
     ap.add_argument("--scale16", action="store_true")
+    ap.add_argument("--inputs", action="store_true",
+                    help="also run the default minimiser from every cached relax input (3 steps each)")
     a = ap.parse_args(argv)
     p = base_params()
     warm_jit(p)
@@ -238,6 +286,8 @@ def main(argv=None) -> int:
         for label, over in (("projected_gradient (model version 2)", CONFIGS[0][1]),
                             ("lbfgs, residual 0.01 (default)", {})):
             text += run_protocols(p.replace(**over), a.steps, label)[0]
+    if a.inputs:
+        text += bench_inputs(p, states) + [""]
     if a.scale16:
         text += bench_scale16(p, [("lbfgs, residual 0.01", CONFIGS[3][1])]) + [""]
     OUT.mkdir(exist_ok=True)

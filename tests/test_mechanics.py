@@ -830,6 +830,16 @@ def test_lbfgs_memory_is_carried_only_while_the_link_set_stays(relaxed):
     cut_warm, i_warm = M.relax(cut, q, copy.deepcopy(nl))
     cut_fresh, i_fresh = M.relax(cut, q, fresh(nl))
     assert cut_warm.identical_to(cut_fresh) and i_warm.iterations == i_fresh.iterations
+    # a fibre turned by pi with the signs of its abscissae flipped (what canonicalisation does to a
+    # fibre whose theta leaves [-pi/2, pi/2)) is the same configuration: the memory is kept
+    flip = g.copy()
+    k = int(flip.pairs[0, 0])
+    flip.theta[k] += np.pi
+    flip.ell[flip.pairs == k] *= -1.0
+    flip_warm, i_flip = M.relax(flip, q, copy.deepcopy(nl))
+    flip_fresh, _ = M.relax(flip, q, fresh(nl))
+    assert not flip_warm.identical_to(flip_fresh)  # the memory was used
+    assert i_flip.energy == pytest.approx(i_same.energy, rel=1e-9)
 
 
 def test_lbfgs_falls_back_to_the_gradient_when_a_direction_runs_out_of_trials(relaxed, monkeypatch):
@@ -843,9 +853,12 @@ def test_lbfgs_falls_back_to_the_gradient_when_a_direction_runs_out_of_trials(re
     p, t0, _, _ = relaxed
     q = p.replace(solver_method="lbfgs", solver_residual_rtol=1e-3)
     a, ia = M.relax(t0, q.replace(solver_residual_rtol=1e-2))
-    g = a.copy()
-    g.R = np.cbrt(g.R**3 + 5e-3)  # enough growth that the usual warm step backtracks once
-    usual, i_usual = M.relax(g, q, copy.deepcopy(ia.neighbour_lists))
+    for growth in (5e-3, 1e-2, 2e-2, 5e-2, 1e-1):  # the first growth at which the usual warm step backtracks
+        g = a.copy()
+        g.R = np.cbrt(g.R**3 + growth)
+        usual, i_usual = M.relax(g, q, copy.deepcopy(ia.neighbour_lists))
+        if i_usual.backtracks:
+            break
     monkeypatch.setattr(minimiser, "MAX_QN_TRIALS", 1)
     out, info = M.relax(g, q, copy.deepcopy(ia.neighbour_lists))
     assert info.converged and info.residual <= 1e-3
@@ -986,6 +999,35 @@ def test_two_loop_kernel_matches_reference():
     np.testing.assert_allclose(h.direction(r, 0.7, Mw), 0.7 * Mw * r, rtol=1e-15)
 
 
+def test_long_projection_kernel_matches_reference():
+    """Which clusters a trial's projection moved further than LONG_PROJECTION x their step: the
+    numba kernel against its NumPy twin, across the periodic boundary, with unlinked fibres (-1)."""
+    from ecmfate.mechanics.minimiser import _long_projections, long_projections_reference
+
+    rng = np.random.default_rng(12)
+    L, m, nq = 6.0, 40, 9
+    fc = rng.integers(-1, nq, m)
+    fc[:nq] = np.arange(nq)  # every cluster has a fibre
+    Y = rng.uniform(-3, 3, (m, 2))
+    th = rng.normal(size=m)
+    step = rng.normal(0, 1e-2, (m, 2)) * rng.uniform(0, 1, m)[:, None]
+    Ypre = wrap_positions(Y + step, L)
+    thpre = th + rng.normal(0, 1e-2, m)
+    Yt = wrap_positions(Ypre + rng.normal(0, 1e-2, (m, 2)) * rng.uniform(0, 3, m)[:, None], L)
+    tht = thpre + rng.normal(0, 1e-2, m)
+    counts = []
+    for factor in (0.5, 2.0, 5.0):
+        out = np.zeros(nq, np.bool_)
+        _long_projections(Y, th, Ypre, thpre, Yt, tht, fc, 0.6, L, factor, out)
+        want = long_projections_reference(Y, th, Ypre, thpre, Yt, tht, fc, 0.6, L, factor, nq)
+        assert np.array_equal(out, want)
+        counts.append(int(out.sum()))
+    assert counts[0] >= counts[1] >= counts[2] and any(0 < k < nq for k in counts)  # both outcomes occur
+    out = np.zeros(nq, np.bool_)
+    _long_projections(Y, th, Ypre, thpre, Ypre, thpre, fc, 0.6, L, 2.0, out)  # no projection move
+    assert not out.any()
+
+
 def test_lbfgs_step_helpers_match_numpy():
     from ecmfate.mechanics.minimiser import _scale_fibre_steps, _step_vector
 
@@ -1009,27 +1051,28 @@ def test_lbfgs_step_helpers_match_numpy():
     np.testing.assert_array_equal(oth, dth * f)
 
 
-def test_lbfgs_projects_clusters_parked_below_the_trigger_back_to_the_target(relaxed):
-    """Hysteresis of the link projection (model version 4): after an accepted step, a link cluster
-    whose error lies between solver_link_restore_factor x trigger and the trigger is projected back
-    to the target (the move counted in ``link_restorations``); with the factor 0 it stays where it
-    is, and a full relax reaches its residual either way, within the constraints."""
-    p, _, t, _ = relaxed
-    q = p.replace(solver_method="lbfgs", solver_residual_rtol=1e-6, solver_max_iter=1)
-    trigger = q.solver_projection_trigger * q.link_tol * q.L_f
-    k = int(t.pairs[0, 0])
-    parked = t.copy()
-    parked.Y[k] += [0.8 * trigger, 0.0]  # every link of fibre k now has an error of about 0.8 trigger
-    _, le = M.constraint_violations(parked, q)
-    assert 0.7 * q.solver_projection_trigger * q.link_tol < le < q.solver_projection_trigger * q.link_tol
-    one, i_one = M.relax(parked, q)
-    assert i_one.link_restorations == 1
-    assert i_one.max_link_error <= q.solver_link_restore_factor * q.solver_projection_trigger * q.link_tol
-    assert i_one.energy == pytest.approx(M.energy(one, q), rel=1e-12)  # the restored state's energy
-    off, i_off = M.relax(parked, q.replace(solver_link_restore_factor=0.0))
-    assert i_off.link_restorations == 0 and i_off.max_link_error > 0.7 * q.solver_projection_trigger * q.link_tol
-    for factor in (0.5, 0.0):
-        full = q.replace(solver_residual_rtol=1e-2, solver_max_iter=400, solver_link_restore_factor=factor)
-        out, info = M.relax(parked, full)
-        assert info.converged and info.residual <= 1e-2
-        assert info.max_link_error <= full.link_tol and info.max_overlap <= full.overlap_tol
+def test_lbfgs_relaxes_a_captured_input_whose_cluster_sits_at_the_trigger():
+    """Regression (model version 4): the relax input of one reconstruction step of the paper grid
+    (moderate tissue, nu_f* 1, P_f 0.5, nu_D* 0.5, seed 3, t = 47.65; tests/data, 190 cells, 1509
+    fibres, 857 links), where a nearly singular 30-link cluster sits exactly at the projection
+    trigger. Every trial that moved it crossed the trigger; its projection, a long move, raised
+    W_delta by about 5 and failed the merit test, and the whole step was halved each time: model
+    version 3 took 400 iterations, 8927 backtracks and 60 s there and stopped at residual 0.05. A
+    failed merit test now shortens first the steps of the clusters whose projection moved further
+    than their step."""
+    from pathlib import Path
+
+    z = np.load(Path(__file__).parent / "data" / "parked_cluster_relax_input.npz")
+    t = Tissue(box_length=float(z["box_length"]), X=z["X"], R=z["R"], eta=z["eta"], Y=z["Y"], theta=z["theta"],
+               is_new=z["is_new"], W_cell=z["W_cell"], pairs=z["pairs"], ell=z["ell"], Z=np.zeros((0, 2)),
+               t=float(z["t"]), phase="reconstruction")
+    p = Params(solver_max_iter=150)
+    order, starts = M._link_clusters(t.pairs, t.n_fibers)
+    err = np.empty(len(starts) - 1)
+    M._cluster_link_errors(t.Y, t.theta, t.pairs[order], t.ell[order], t.box_length, starts, err)
+    trigger = p.solver_projection_trigger * p.link_tol * p.L_f
+    assert 0.99999 * trigger <= err.max() <= trigger and np.diff(starts)[err.argmax()] == 30
+    out, info = M.relax(t, p)
+    assert info.converged and info.residual <= p.solver_residual_rtol
+    assert info.iterations < 150 and info.backtracks < 100
+    assert info.max_link_error <= p.link_tol and info.max_overlap <= p.overlap_tol

@@ -111,13 +111,6 @@ class Params:
                                           "pure numerics: hysteresis between trigger and target keeps nearly "
                                           "degenerate link loops from being re-projected (with large moves) at "
                                           "every step")
-    solver_link_restore_factor: float = _d(0.5, "after each accepted 'lbfgs' step, the link clusters whose max "
-                                           "|Psi| exceeds this fraction of the projection trigger are projected "
-                                           "back to the target (0: off)",
-                                           "pure numerics (model version 4): a cluster left just below the "
-                                           "trigger made every trial cross it, be Newton-projected to the target "
-                                           "and fail the Armijo test (400 iterations, 8927 backtracks in one "
-                                           "step); docs/performance.md")
     solver_gs_sweeps: int = _d(50, "Gauss-Seidel sweeps on the links before switching to the Newton projection",
                                "pure numerics: Gauss-Seidel stalls on redundant link loops (triangles of "
                                "mutually linked fibres); Newton with CG does not")
@@ -269,7 +262,7 @@ class Params:
         for name in nonneg:
             if not getattr(self, name) >= 0:
                 raise ParameterError(f"parameter {name!r} must be >= 0, got {getattr(self, name)!r}")
-        for name in ("chi_l", "P_f", "initial_link_fraction", "solver_link_restore_factor"):
+        for name in ("chi_l", "P_f", "initial_link_fraction"):
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
                 raise ParameterError(f"parameter {name!r} must lie in [0, 1], got {v!r}")

@@ -826,12 +826,12 @@ def _violations(X, R, Y, theta, pairs, ell, L, params: Params, nl: NeighbourList
 
 
 def _project(X, R, Y, theta, pairs, ell, L, params: Params, nl: NeighbourLists, starts, initial: bool = False,
-             per_cluster: bool = False, trigger_factor: float = 1.0):
+             per_cluster: bool = False):
     """Project (in place) onto the constraints, to solver_projection_tol_factor times the
     tolerances: links by Gauss-Seidel sweeps, then Newton-PCG if the sweeps stall (redundant
     link loops); cells by Gauss-Seidel sweeps, rebuilding the lists when cells moved too far.
-    The link projection runs when max |Psi| exceeds trigger_factor * solver_projection_trigger *
-    link_tol * L_f (with ``per_cluster``, on the clusters above that only).
+    The link projection runs when max |Psi| exceeds solver_projection_trigger * link_tol * L_f
+    (with ``per_cluster``, on the clusters above that only).
     Returns (GS sweeps + Newton-CG iterations, max relative overlap, max |Psi| / L_f)."""
     w_th = params.solver_theta_factor
     f = params.solver_projection_tol_factor
@@ -840,7 +840,7 @@ def _project(X, R, Y, theta, pairs, ell, L, params: Params, nl: NeighbourLists, 
     if len(pairs):
         tol_l = f * params.link_tol * params.L_f
         le = _link_errors_max(Y, theta, pairs, ell, L)
-        trigger = trigger_factor * params.solver_projection_trigger * params.link_tol * params.L_f
+        trigger = params.solver_projection_trigger * params.link_tol * params.L_f
         trig = trigger if per_cluster else 0.0
         if le > trigger:
             s, le = _project_links_gs(Y, theta, pairs, ell, L, w_th, tol_l, params.solver_gs_sweeps, starts, trig)

@@ -43,10 +43,8 @@ class RelaxInfo:
     merit. The constraint tolerances hold in every returned state
     (otherwise :class:`RelaxError` is raised). ``projection_work`` counts Gauss-Seidel sweeps
     plus Newton/CG iterations of the projections, ``cg_iterations`` the CG iterations of the
-    tangent-space projections of the gradient, ``link_restorations`` the accepted steps after which
-    link clusters were projected back to the target (``lbfgs``: :func:`_restore_links`).
-    ``residual`` is the relative KKT residual of the returned state (:mod:`.stationarity`; the time
-    series' ``relax_residual``)."""
+    tangent-space projections of the gradient. ``residual`` is the relative KKT residual of the
+    returned state (:mod:`.stationarity`; the time series' ``relax_residual``)."""
 
     iterations: int
     energy_start: float
@@ -61,7 +59,6 @@ class RelaxInfo:
     step_scale: float = 1.0
     energy_smoothed: float = float("nan")
     residual: float = float("nan")
-    link_restorations: int = 0
     neighbour_lists: NeighbourLists | None = field(default=None, repr=False, compare=False)
 
 
@@ -312,7 +309,7 @@ def relax(tissue: Tissue, params: Params, nl: NeighbourLists | None = None) -> t
                      max_link_error=le, neighbour_rebuilds=nl.rebuilds - rebuilds0, converged=ctx.converged,
                      backtracks=ctx.backtracks, projection_work=ctx.work, cg_iterations=ctx.cg_total,
                      step_scale=ctx.scale, energy_smoothed=best[5], residual=float(ctx.rho_best),
-                     link_restorations=ctx.restorations, neighbour_lists=nl)
+                     neighbour_lists=nl)
     return t, info
 
 
@@ -346,7 +343,6 @@ class _Ctx:
     iterations: int = 0
     backtracks: int = 0
     cg_total: int = 0
-    restorations: int = 0
     converged: bool = False
     rho_best: float | None = None
     rho_cur: float | None = None
@@ -358,6 +354,51 @@ class _Ctx:
     merit_mu: np.ndarray | None = None
     psi_cur: np.ndarray | None = None
     psi_t: np.ndarray | None = None
+    long_projection: np.ndarray | None = None  # per cluster: did the last trial's projection move it
+    fc: np.ndarray | None = None                # further than its step? (fc: the fibres' clusters)
+
+
+LONG_PROJECTION = 2.0  # a cluster's projection is "long" when it moves a fibre further than this x its step
+
+
+@njit(cache=True)
+def _long_projections(Y, th, Ypre, thpre, Yt, tht, fc, half_Lf, L, factor, out):
+    """out[q] = True where the projection (Ypre, thpre) -> (Yt, tht) moved some fibre of cluster q
+    further than ``factor`` times the largest step (Y, th) -> (Ypre, thpre) of its fibres; a fibre's
+    move is |dY| + half_Lf |dtheta| (its tip's bound), positions by the minimal image."""
+    nq = out.shape[0]
+    pmax = np.zeros(nq)
+    smax = np.zeros(nq)
+    for k in range(Y.shape[0]):
+        q = fc[k]
+        if q < 0:
+            continue
+        dx = Ypre[k, 0] - Y[k, 0]
+        dy = Ypre[k, 1] - Y[k, 1]
+        dx -= L * math.floor(dx / L + 0.5)
+        dy -= L * math.floor(dy / L + 0.5)
+        smax[q] = max(smax[q], math.sqrt(dx * dx + dy * dy) + half_Lf * abs(thpre[k] - th[k]))
+        dx = Yt[k, 0] - Ypre[k, 0]
+        dy = Yt[k, 1] - Ypre[k, 1]
+        dx -= L * math.floor(dx / L + 0.5)
+        dy -= L * math.floor(dy / L + 0.5)
+        pmax[q] = max(pmax[q], math.sqrt(dx * dx + dy * dy) + half_Lf * abs(tht[k] - thpre[k]))
+    for q in range(nq):
+        out[q] = pmax[q] > factor * smax[q]
+
+
+def long_projections_reference(Y, th, Ypre, thpre, Yt, tht, fc, half_Lf, L, factor, n_clusters):
+    """NumPy twin of :func:`_long_projections`."""
+    from ..state import minimal_image
+
+    step = np.hypot(*minimal_image(Ypre - Y, L).T) + half_Lf * np.abs(thpre - th)
+    proj = np.hypot(*minimal_image(Yt - Ypre, L).T) + half_Lf * np.abs(tht - thpre)
+    out = np.zeros(n_clusters, bool)
+    for q in range(n_clusters):
+        f = fc == q
+        if f.any():
+            out[q] = proj[f].max() > factor * step[f].max()
+    return out
 
 
 def _try(c: _Ctx, dX, dY, dth, tau, tau_th):
@@ -369,7 +410,12 @@ def _try(c: _Ctx, dX, dY, dth, tau, tau_th):
     finite = _trial_step(c.X, c.Y, c.th, dX, dY, dth, tau, tau_th, p.solver_max_step, 0.5 * p.L_f, Xt, Yt, tht)
     if not finite:
         raise RelaxError(f"relax: positions became non-finite at iteration {c.iterations} (step {tau:.3g})")
+    if c.long_projection is not None:
+        Ypre, thpre = Yt.copy(), tht.copy()
     w_, ov_t, le_t = _project(Xt, c.R, Yt, tht, c.pairs, c.ell, c.L, p, c.nl, c.starts, per_cluster=c.per_cluster)
+    if c.long_projection is not None:
+        _long_projections(c.Y, c.th, Ypre, thpre, Yt, tht, c.fc, 0.5 * p.L_f, c.L, LONG_PROJECTION,
+                          c.long_projection)
     c.work += w_
     out_t, gXt, gYt, gtht = _eval(Xt, c.R, Yt, tht, c.Wk, c.pairs, c.L, p, c.nl, True, p.solver_kink_smoothing)
     Et = float(out_t[4])
@@ -484,39 +530,6 @@ def _loop_projected_gradient(c: _Ctx) -> None:
     c.scale_out = max(min(scale, last_scale), last_scale / 2)  # a step length that worked
 
 
-def _restore_links(c: _Ctx, cerr: np.ndarray) -> bool:
-    """Hysteresis of the link projection, after an accepted step: project the link clusters whose
-    max |Psi| exceeds solver_link_restore_factor times the trigger back to the target, and move there
-    (energy and gradient re-evaluated; no Armijo test: the move is a restoration of Psi = 0 along
-    the constraint normals, to first order free in the Lagrangian merit W_delta - mu.Psi).
-
-    Without it a cluster can sit just below the trigger: every trial then crosses it, is projected
-    (Newton, for a nearly degenerate loop a large move) down to the target and fails the Armijo
-    test, so that the step control only shrinks that cluster's step (one reconstruction step took
-    400 iterations and 8927 backtracks; docs/performance.md). Returns True if it moved; a
-    restoration that leaves any iterate target unmet, or a non-finite energy, is discarded."""
-    p = c.params
-    _cluster_link_errors(c.Y, c.th, c.pairs, c.ell, c.L, c.starts, cerr)
-    if not cerr.max() > p.solver_link_restore_factor * c.le_ok * p.L_f:
-        return False
-    X, Y, th = c.X.copy(), c.Y.copy(), c.th.copy()
-    w_, ov, le = _project(X, c.R, Y, th, c.pairs, c.ell, c.L, p, c.nl, c.starts, per_cluster=True,
-                          trigger_factor=p.solver_link_restore_factor)
-    c.work += w_
-    if ov > c.ov_ok or le > c.le_ok:
-        return False
-    out, gX, gY, gth = _eval(X, c.R, Y, th, c.Wk, c.pairs, c.L, p, c.nl, True, p.solver_kink_smoothing)
-    if not (math.isfinite(float(out[4])) and _finite(X, Y, th)):
-        return False
-    c.X, c.Y, c.th, c.gX, c.gY, c.gth = X, Y, th, gX, gY, gth
-    c.E = float(out[4])
-    c.E_exact = float(out[0] + out[1] + out[2])
-    c.rho_cur = None
-    c.best_is_current = False
-    c.restorations += 1
-    return True
-
-
 MAX_QN_TRIALS = 16  # trials of one quasi-Newton direction before the scaled gradient replaces it
 
 
@@ -544,15 +557,15 @@ def _loop_lbfgs(c: _Ctx) -> None:
     * **per-cluster step control** D: the link constraints are separable by cluster, so a trial whose
       projection leaves some clusters above the target shortens the step of those clusters only
       (factor 1/4, down to 0; growing back x2 after each accepted step), not the whole step; the
-      projection sweeps (and, where they stall, Newton-projects) only the clusters above the trigger;
+      projection sweeps (and, where they stall, Newton-projects) only the clusters above the trigger.
+      A trial that fails the merit test shortens first the steps of the clusters whose projection
+      moved some fibre further than LONG_PROJECTION times the cluster's step (model version 4):
+      near a singular linkage that projection is a long move that raises the energy at any step
+      length, so halving the whole step stalled the relax (a captured step: 400 iterations, 8927
+      backtracks; now 81 iterations);
     * **Lagrangian merit** W_delta - mu.Psi in the Armijo test (mu of the current iterate): a link
       error left within the target is worth mu.Psi of energy, and a projection back to Psi = 0 is
-      not charged for it;
-    * **hysteresis of the link projection** (model version 4): after each accepted step the clusters
-      above solver_link_restore_factor times the trigger are projected back to the target
-      (:func:`_restore_links`), so that no cluster stays parked just below the trigger, where every
-      trial crossed it and failed. The pair (s, y) of the memory spans the whole move, restoration
-      included.
+      not charged for it.
     """
     p = c.params
     n, m = len(c.X), len(c.Y)
@@ -585,6 +598,8 @@ def _loop_lbfgs(c: _Ctx) -> None:
         cerr = np.empty(len(c.starts) - 1)
         c.psi_cur = np.zeros((len(c.pairs), 2))
         c.psi_t = np.zeros((len(c.pairs), 2))
+        c.long_projection = np.zeros(len(c.starts) - 1, np.bool_)
+        c.fc = fc
     while c.iterations < p.solver_max_iter:
         c.iterations += 1
         rho, rX, gTY, gTth = _stationary(c)
@@ -640,6 +655,13 @@ def _loop_lbfgs(c: _Ctx) -> None:
                         cf[bad] *= 0.25
                         cf[cf < 1e-3] = 0.0
                         continue
+                elif linked and np.any(cf[c.long_projection] > 0.0):
+                    # the merit test failed on a trial whose projection moved some clusters further than
+                    # their step (a nearly singular loop): that move, not the step length, is the likely
+                    # culprit, so shorten their steps first, the whole step only when none is left
+                    cf[c.long_projection] *= 0.25
+                    cf[cf < 1e-3] = 0.0
+                    continue
                 alpha *= 0.5
             if accepted or not hist.count:
                 break
@@ -648,13 +670,10 @@ def _loop_lbfgs(c: _Ctx) -> None:
             break
         if linked:
             cf = np.minimum(1.0, np.maximum(2.0 * cf, 1e-3))
-        X0, Y0, th0 = c.X, c.Y, c.th
-        _accept(c, trial)
-        if linked and p.solver_link_restore_factor > 0.0:
-            _restore_links(c, cerr)
-        s_prev = np.empty(nvar)  # the step actually taken, the link restoration included
-        _step_vector(X0, Y0, th0, c.X, c.Y, c.th, L, s_prev)
+        s_prev = np.empty(nvar)
+        _step_vector(c.X, c.Y, c.th, trial[0], trial[1], trial[2], L, s_prev)
         r_prev = r
+        _accept(c, trial)
     # the stationary point of W_delta is the result (not the lowest exact W met on the way: that
     # iterate may be far from stationary; the two differ by at most W~ delta / (4 g) per shell term)
     c.best = (c.X.copy(), c.Y.copy(), c.th.copy(), 0.0, 0.0, c.E)
