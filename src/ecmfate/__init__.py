@@ -17,6 +17,8 @@ except PackageNotFoundError:  # running from a source tree without installation
 #: scipy, random streams no longer keyed on quantifier settings (same model, other random draws).
 #: 3: the converged minimiser (solver_method = "lbfgs", KKT residual <= 0.01 at every step) is the
 #: default (issue 12).
+#: 4: lbfgs shortens first the steps of the link clusters whose projection moved further than their
+#: step when a trial fails the merit test; its memory key ignores the sign of the abscissae.
 MODEL_VERSION = "4"
 
 from .params import ParameterError, Params  # noqa: E402
