@@ -137,6 +137,16 @@ def capture(p: Params, steps: int) -> dict:
     return got
 
 
+def growth_step(cur, q: Params, nl):
+    """One time step of cell growth (R^3 += 7e-4) relaxed with ``q``, lists and warm start carried:
+    (relax input, output, RelaxInfo, wall seconds of the relax)."""
+    g = cur.copy()
+    g.R = np.cbrt(g.R**3 + 7e-4)
+    t0 = time.perf_counter()
+    out, info = mechanics.relax(g, q, nl)
+    return g, out, info, time.perf_counter() - t0
+
+
 def bench_steps(p: Params, states: dict, refs: int, steps: int = 10) -> list[str]:
     """From each captured state, first relaxed to a stationary point (L-BFGS, residual 1e-3, not
     timed), ``steps`` growth steps R^3 += 7e-4 (one time step of cell growth) with each method, lists
@@ -154,11 +164,8 @@ def bench_steps(p: Params, states: dict, refs: int, steps: int = 10) -> list[str
             nl, times, res, its, exc, tight_res, own = None, [], [], [], [], [], []
             cur = mechanics.relax(s0, q)[0]
             for k in range(steps):  # growth steps along the method's own path
-                g = cur.copy()
-                g.R = np.cbrt(g.R**3 + 7e-4)
-                t0 = time.perf_counter()
-                cur, info = mechanics.relax(g, q, nl)
-                times.append(time.perf_counter() - t0)
+                g, cur, info, dt = growth_step(cur, q, nl)
+                times.append(dt)
                 nl = info.neighbour_lists
                 res.append(info.residual)
                 its.append(info.iterations)
@@ -196,11 +203,8 @@ def bench_inputs(p: Params, states: dict, steps: int = 3) -> list[str]:
             cur = mechanics.relax(mechanics.relax(st, prep)[0], p)[0]
             nl, times, its, res, exc, own = None, [], [], [], [], []
             for _ in range(steps):
-                g = cur.copy()
-                g.R = np.cbrt(g.R**3 + 7e-4)
-                t0 = time.perf_counter()
-                cur, info = mechanics.relax(g, p, nl)
-                times.append(time.perf_counter() - t0)
+                g, cur, info, dt = growth_step(cur, p, nl)
+                times.append(dt)
                 nl = info.neighbour_lists
                 its.append(info.iterations)
                 res.append(info.residual)
