@@ -5,7 +5,8 @@
 
 Reruns ``ecmfate reconstruct`` on that input (the same random streams as the workflow job), wraps
 ``mechanics.relax`` and, at the first step after ``--after`` (t_ref) whose relax took at least
-``--min-iterations`` iterations or ``--min-seconds`` seconds, pickles the step's input tissue, a
+``--min-iterations`` iterations or ``--min-seconds`` seconds or ended with a relative residual of at
+least ``--min-residual``, pickles the step's input tissue, a
 copy of the neighbour-list object passed in (it carries the warm start: L-BFGS memory, step factor,
 multipliers), the parameters, the RelaxInfo and the per-step log so far, then exits. Replay with::
 
@@ -41,10 +42,11 @@ def main(argv=None) -> int:
     ap.add_argument("--after", type=float, default=0.0, help="only steps with t above this (t_ref)")
     ap.add_argument("--min-iterations", type=int, default=None)
     ap.add_argument("--min-seconds", type=float, default=None)
+    ap.add_argument("--min-residual", type=float, default=None)
     ap.add_argument("-o", "--output", required=True, help="pickle to write")
     a = ap.parse_args(argv)
-    if a.min_iterations is None and a.min_seconds is None:
-        ap.error("give --min-iterations and/or --min-seconds")
+    if a.min_iterations is None and a.min_seconds is None and a.min_residual is None:
+        ap.error("give --min-iterations, --min-seconds and/or --min-residual")
     inner = mechanics.relax
     log = []
 
@@ -57,7 +59,8 @@ def main(argv=None) -> int:
         dt = time.perf_counter() - t0
         log.append((tissue.t, dt, info.iterations, info.residual, info.backtracks))
         slow = ((a.min_iterations is not None and info.iterations >= a.min_iterations)
-                or (a.min_seconds is not None and dt >= a.min_seconds))
+                or (a.min_seconds is not None and dt >= a.min_seconds)
+                or (a.min_residual is not None and info.residual >= a.min_residual))
         if watch and slow:
             with open(a.output, "wb") as f:
                 pickle.dump(dict(t_in=t_in, nl_in=nl_in, params=params, info=info, log=log), f)

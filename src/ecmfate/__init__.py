@@ -19,7 +19,12 @@ except PackageNotFoundError:  # running from a source tree without installation
 #: default (issue 12).
 #: 4: lbfgs shortens first the steps of the link clusters whose projection moved further than their
 #: step when a trial fails the merit test; its memory key ignores the sign of the abscissae.
-MODEL_VERSION = "4"
+#: 5: accepted iterates may keep link errors up to solver_link_accept_factor (0.9) * link_tol, above
+#: the projection trigger (0.5), so that a cluster whose projection stalls just above the trigger
+#: no longer blocks every step; a trial passing the plain Armijo test on W_delta is accepted even
+#: where the Lagrangian merit fails (multipliers of 1e9 on nearly singular linkages); the residual
+#: is relative to max(|grad W_delta|, solver_residual_force_floor), absolute in force-free states.
+MODEL_VERSION = "5"
 
 from .params import ParameterError, Params  # noqa: E402
 from .state import Tissue  # noqa: E402

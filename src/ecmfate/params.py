@@ -111,6 +111,11 @@ class Params:
                                           "pure numerics: hysteresis between trigger and target keeps nearly "
                                           "degenerate link loops from being re-projected (with large moves) at "
                                           "every step")
+    solver_link_accept_factor: float = _d(0.9, "accepted iterates keep max |Psi| within this fraction of "
+                                          "link_tol * L_f (at least solver_projection_trigger)",
+                                          "pure numerics: a cluster whose projection stalls just above the "
+                                          "trigger (a nearly singular loop) must still be acceptable, or every "
+                                          "step that moves it fails (the fourth slow window, model version 5)")
     solver_gs_sweeps: int = _d(50, "Gauss-Seidel sweeps on the links before switching to the Newton projection",
                                "pure numerics: Gauss-Seidel stalls on redundant link loops (triangles of "
                                "mutually linked fibres); Newton with CG does not")
@@ -129,6 +134,13 @@ class Params:
                                      "issue 12 target: stationarity to 1 % of the gradient norm; the "
                                      "projected-gradient method uses it only with solver_energy_rtol = 0 "
                                      "(otherwise it keeps its energy-stall test, results unchanged)")
+    solver_residual_force_floor: float = _d(1.0, "the KKT residual is taken relative to max(|grad W_delta|_M, "
+                                            "this force): below it the stop is absolute, |reduced grad|_M <= "
+                                            "solver_residual_rtol * floor",
+                                            "pure numerics (model version 5): a tissue that relaxes to an almost "
+                                            "force-free state (degraded networks of the dynamic tissue, W ~ 10-40 "
+                                            "with |grad W| -> 1e-6) has a relative residual near 1 at round-off; "
+                                            "paper-size relaxed states carry |grad W|_M of 200-400")
     solver_lbfgs_memory: int = _d(8, "number of (step, gradient change) pairs kept by the 'lbfgs' minimiser",
                                   "pure numerics: usual L-BFGS range 5-20")
     overlap_tol: float = _d(1e-3, "allowed relative cell overlap (R_i+R_j-|X_i-X_j|)/(R_i+R_j)",
@@ -258,7 +270,8 @@ class Params:
                 raise ParameterError(f"parameter {name!r} must be > 0, got {getattr(self, name)!r}")
         nonneg = ["W0", "W1", "W_ff", "c1", "nu_d", "nu_f", "nu_R", "nu_D", "nu_a", "rho_g", "rho0",
                   "rho_R_star", "d0_sph", "m_sph", "t_homeostasis", "t_reconstruction", "n_fibers",
-                  "overlap_tol", "link_tol", "neighbour_skin", "snapshot_every", "density_smoothing_length"]
+                  "overlap_tol", "link_tol", "neighbour_skin", "snapshot_every", "density_smoothing_length",
+                  "solver_residual_force_floor"]
         for name in nonneg:
             if not getattr(self, name) >= 0:
                 raise ParameterError(f"parameter {name!r} must be >= 0, got {getattr(self, name)!r}")
@@ -289,6 +302,9 @@ class Params:
         if self.sph_boundary_x not in ("periodic", "neumann"):
             raise ParameterError("parameter 'sph_boundary_x' must be 'periodic' or 'neumann', "
                                  f"got {self.sph_boundary_x!r}")
+        if not self.solver_projection_trigger <= self.solver_link_accept_factor <= 1.0:
+            raise ParameterError("parameter 'solver_link_accept_factor' must lie in [solver_projection_trigger, 1], "
+                                 f"got {self.solver_link_accept_factor!r}")
         if self.sph_max_substeps < 1:
             raise ParameterError("parameter 'sph_max_substeps' must be >= 1")
         if self.record_every < 1:

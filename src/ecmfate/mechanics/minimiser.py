@@ -214,8 +214,8 @@ def relax(tissue: Tissue, params: Params, nl: NeighbourLists | None = None) -> t
        Gauss-Seidel projection onto Psi = 0 (Newton-PCG fallback) and |X_i - X_j| >= R_i + R_j;
     3. accept z' if W_delta(z') < W_delta(z), W_delta(z') <= W_delta(z) + sigma grad W_delta.(z' - z)
        (Armijo, sigma = solver_armijo) and z' lies within the projection targets (relative
-       overlap <= solver_projection_tol_factor * overlap_tol, |Psi|/L_f <= solver_projection_trigger
-       * link_tol); otherwise tau is halved and the step retried (down to solver_min_step_factor *
+       overlap <= solver_projection_tol_factor * overlap_tol, |Psi|/L_f <= solver_link_accept_factor
+       * link_tol; the link projection itself runs only above solver_projection_trigger * link_tol); otherwise tau is halved and the step retried (down to solver_min_step_factor *
        solver_step). After an accepted step tau doubles (up to solver_step_max_factor *
        solver_step) if the decrease reached half the linear prediction at the first try, and
        halves if it was below a quarter of it.
@@ -258,7 +258,7 @@ def relax(tissue: Tissue, params: Params, nl: NeighbourLists | None = None) -> t
     X, Y, th = t.X, t.Y, t.theta
     ov, le = _violations(X, R, Y, th, pairs, ell, L, params, nl)
     ov_ok = params.solver_projection_tol_factor * params.overlap_tol  # solver targets: accepted
-    le_ok = params.solver_projection_trigger * params.link_tol        # iterates stay within them
+    le_ok = params.solver_link_accept_factor * params.link_tol        # iterates stay within them
     work = 0
     if ov > ov_ok or le > le_ok:
         # the input's energy only (its gradient is not needed), then project the start within the
@@ -431,9 +431,14 @@ def _try(c: _Ctx, dX, dY, dth, tau, tau_th):
         _links_residual(Yt, tht, c.pairs, c.ell, c.L, c.psi_t)
         dpsi = float(np.sum(c.merit_mu * (c.psi_t - c.psi_cur)))
         Mt, Mc, sl = Et - dpsi, c.E, slope - dpsi
-        ok = Mt < Mc and Mt <= Mc + p.solver_armijo * min(sl, 0.0) and ov_t <= c.ov_ok and le_t <= c.le_ok
+        ok = Mt < Mc and Mt <= Mc + p.solver_armijo * min(sl, 0.0)
+        # or the plain Armijo test on W_delta (model version 5): on a nearly singular linkage the
+        # multipliers reach 1e9, and mu.Psi of a tangent step is then the tangent projection's
+        # round-off, of either sign and larger than the decrease of W_delta, at every step length
+        ok = ok or (Et < c.E and Et <= c.E + p.solver_armijo * min(slope, 0.0))
     else:
-        ok = Et < c.E and Et <= c.E + p.solver_armijo * min(slope, 0.0) and ov_t <= c.ov_ok and le_t <= c.le_ok
+        ok = Et < c.E and Et <= c.E + p.solver_armijo * min(slope, 0.0)
+    ok = ok and ov_t <= c.ov_ok and le_t <= c.le_ok
     return ok, (Xt, Yt, tht, out_t, gXt, gYt, gtht, ov_t, le_t, Et, slope)
 
 
@@ -565,7 +570,10 @@ def _loop_lbfgs(c: _Ctx) -> None:
       backtracks; now 81 iterations);
     * **Lagrangian merit** W_delta - mu.Psi in the Armijo test (mu of the current iterate): a link
       error left within the target is worth mu.Psi of energy, and a projection back to Psi = 0 is
-      not charged for it.
+      not charged for it. A trial that passes the plain Armijo test on W_delta is accepted too
+      (model version 5): where a linkage is nearly singular (multipliers of 1e9) the merit's
+      mu.Psi is round-off of the tangent projection, which made every step length fail (a
+      captured regular-tissue step stopped after 4 iterations at residual 0.18).
     """
     p = c.params
     n, m = len(c.X), len(c.Y)

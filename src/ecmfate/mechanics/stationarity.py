@@ -7,10 +7,12 @@ The constrained minimum of W under Phi_ij <= 0 (cells) and Psi_km = 0 (links) sa
 where dW is the subdifferential of W: an elementary term (paper eq. Wrep) whose d lies on its
 support edge g contributes any fraction alpha in [0, 1] of its inside gradient. The residual is
 
-    rho = min_{mu, lambda >= 0, alpha in [0,1]} |grad W + J^T mu + A lambda|_M / |grad W_delta|_M,
+    rho = min_{mu, lambda >= 0, alpha in [0,1]} |grad W + J^T mu + A lambda|_M / max(|grad W_delta|_M, F0),
 
 with the mobility metric |v|_M^2 = |v_X|^2 + |v_Y|^2 + solver_theta_factor |v_theta|^2 (the one the
-minimiser steps in), elementary terms with |g - d| < delta = solver_kink_smoothing counted as on
+minimiser steps in), F0 = solver_residual_force_floor (below that total force the test is
+absolute: a tissue that relaxes to an almost force-free state would otherwise read rho ~ 1 at
+round-off), elementary terms with |g - d| < delta = solver_kink_smoothing counted as on
 the edge, and cells "touching" when their relative gap (|X_i - X_j| - R_i - R_j)/(R_i + R_j) is
 below overlap_tol.
 
@@ -121,6 +123,7 @@ def _residual(X, R, Y, th, gX, gY, gth, pairs, ell, starts, L, params: Params, n
     else:
         rX[:] = gX
     rn2 = float(np.sum(rX * rX) + np.sum(gTY * gTY) + w * np.sum(gTth * gTth))
+    gn2 = max(gn2, params.solver_residual_force_floor**2)  # near-force-free states: an absolute stop
     rho = math.sqrt(rn2 / gn2) if gn2 > 0.0 else 0.0
     return rho, rX, gTY, gTth
 
@@ -251,7 +254,7 @@ def stationarity_reference(tissue: Tissue, params: Params, band: float | None = 
     sq[2 * n + 2 * m:] = math.sqrt(w)
     _, gdX, gdY, gdth = energy_and_gradient_reference(tissue, params, smoothing=params.solver_kink_smoothing)
     gd = np.concatenate([gdX.ravel(), gdY.ravel(), gdth])
-    denom = float(np.linalg.norm(sq * gd))
+    denom = max(float(np.linalg.norm(sq * gd)), params.solver_residual_force_floor)
     if denom == 0.0:
         return 0.0
     if not cols:
