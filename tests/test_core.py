@@ -53,6 +53,9 @@ def test_from_dict_partial_and_strings():
 @pytest.mark.parametrize("bad, word", [
     ({"nu_ff": 1.0}, "nu_ff"), ({"dt": -1}, "dt"), ({"P_f": 1.5}, "P_f"), ({"n_fibers": 1.5}, "n_fibers"),
     ({"dt": "abc"}, "dt"), ({"chi_l": 1.0}, "chi_l"), ({"W_cell_law": "x"}, "W_cell_law"),
+    ({"solver_link_accept_factor": 0.3}, "solver_link_accept_factor"),
+    ({"solver_link_accept_factor": 1.2}, "solver_link_accept_factor"),
+    ({"solver_residual_force_floor": -1.0}, "solver_residual_force_floor"),
 ])
 def test_bad_parameters_name_the_key(bad, word):
     with pytest.raises(ParameterError, match=word):

@@ -1051,6 +1051,72 @@ def test_lbfgs_step_helpers_match_numpy():
     np.testing.assert_array_equal(oth, dth * f)
 
 
+def _captured_relax_input(name: str) -> Tissue:
+    """A relax input captured from a paper-grid job by benchmarks/capture_relax.py (tests/data)."""
+    from pathlib import Path
+
+    z = np.load(Path(__file__).parent / "data" / f"{name}.npz")
+    return Tissue(box_length=float(z["box_length"]), X=z["X"], R=z["R"], eta=z["eta"], Y=z["Y"], theta=z["theta"],
+                  is_new=z["is_new"], W_cell=z["W_cell"], pairs=z["pairs"], ell=z["ell"], Z=np.zeros((0, 2)),
+                  t=float(z["t"]), phase="reconstruction")
+
+
+def test_lbfgs_accepts_link_errors_above_the_trigger_where_a_projection_stalls():
+    """Regression (model version 5): moderate tissue, nu_f* 0.25, P_f 0.4, nu_D* 0.5, seed 1,
+    t = 58.55 of the v4 grid (190 cells, 1531 fibres, 634 links; that job took 560 s). A small
+    nearly singular cluster sits at the link errors accepted until version 4 (the trigger, 0.5
+    link_tol), and its projection stalls just above them: every trial that moved it missed the
+    target, the cluster was frozen and the step ran to the cap. Accepting iterates up to
+    solver_link_accept_factor = 0.9 link_tol (the projection still triggers at 0.5) lets it move."""
+    t = _captured_relax_input("stalled_projection_relax_input")
+    p = Params(solver_max_iter=150)
+    ov, le = M.constraint_violations(t, p)
+    assert 0.99 * p.solver_projection_trigger * p.link_tol <= le <= p.solver_projection_trigger * p.link_tol
+    out, info = M.relax(t, p)
+    assert info.converged and info.residual <= p.solver_residual_rtol and info.iterations < 150
+    assert info.max_link_error <= p.solver_link_accept_factor * p.link_tol and info.max_overlap <= p.overlap_tol
+    # version 4's bound: the step does not converge within the cap
+    _, old = M.relax(t, p.replace(solver_link_accept_factor=p.solver_projection_trigger))
+    assert not old.converged and old.residual > 0.05 and info.energy < old.energy
+
+
+def test_lbfgs_accepts_a_plain_armijo_decrease_where_the_merit_is_round_off():
+    """Regression (model version 5): regular tissue, nu_f* 1, P_f 0.5, nu_D* 1, seed 1, t = 80.05 of
+    the v4 grid (190 cells, 1597 fibres, 997 links). A nearly singular 35-link cluster carries
+    multipliers of about 1e9, so the merit's mu.(Psi' - Psi) along a tangent step is the tangent
+    projection's round-off, larger than the decrease of W_delta and of either sign at every step
+    length: version 4 stopped after 4 iterations at residual 0.18 ("no step lowers the merit")
+    with W 0.9 % above the minimum reached here. A trial that passes the plain Armijo test on
+    W_delta is now accepted too (checked to fail without that rule)."""
+    t = _captured_relax_input("singular_merit_relax_input")
+    p = Params(solver_max_iter=200)
+    out, info = M.relax(t, p)
+    assert info.converged and info.residual <= p.solver_residual_rtol
+    assert info.iterations > 10 and info.energy < 3090.0 < info.energy_start
+    assert info.max_link_error <= p.link_tol and info.max_overlap <= p.overlap_tol
+    assert M.stationarity_residual(out, p) <= 1.5 * p.solver_residual_rtol
+
+
+def test_residual_is_absolute_below_the_force_floor():
+    """Regression (model version 5): dynamic tissue, nu_f* 0.25, P_f 0.2, nu_D* 1, seed 2, t = 104.55
+    of the v4 grid: a degraded network (1280 fibres, 59 links, W = 40) that relaxes to an almost
+    force-free state, |grad W_delta|_M from 6.9 to 1e-6. The relative residual stays near 1 there
+    (round-off over round-off), and version 4 recorded it for every later step of the job. Relative
+    to max(|grad W_delta|_M, solver_residual_force_floor) the test is absolute below the floor."""
+    t = _captured_relax_input("force_free_relax_input")
+    p = Params()
+    out, info = M.relax(t, p)
+    assert info.converged and info.residual <= p.solver_residual_rtol and info.iterations < 150
+    _, gX, gY, gth = M.energy_and_gradient(out, p)
+    gnorm = math.sqrt(np.sum(gX**2) + np.sum(gY**2) + p.solver_theta_factor * np.sum(gth**2))
+    assert gnorm < p.solver_residual_force_floor  # the stop was absolute
+    # the twin agrees: the residual relative to the floor, and without it a relative residual ~ 1
+    assert M.stationarity_residual(out, p) <= p.solver_residual_rtol
+    assert M.stationarity_residual(out, p.replace(solver_residual_force_floor=0.0)) > 0.3
+    _, old = M.relax(t, p.replace(solver_residual_force_floor=0.0))
+    assert old.residual > 0.3
+
+
 def test_lbfgs_relaxes_a_captured_input_whose_cluster_sits_at_the_trigger():
     """Regression (model version 4): the relax input of one reconstruction step of the paper grid
     (moderate tissue, nu_f* 1, P_f 0.5, nu_D* 0.5, seed 3, t = 47.65; tests/data, 190 cells, 1509
@@ -1060,12 +1126,7 @@ def test_lbfgs_relaxes_a_captured_input_whose_cluster_sits_at_the_trigger():
     version 3 took 400 iterations, 8927 backtracks and 60 s there and stopped at residual 0.05. A
     failed merit test now shortens first the steps of the clusters whose projection moved further
     than their step."""
-    from pathlib import Path
-
-    z = np.load(Path(__file__).parent / "data" / "parked_cluster_relax_input.npz")
-    t = Tissue(box_length=float(z["box_length"]), X=z["X"], R=z["R"], eta=z["eta"], Y=z["Y"], theta=z["theta"],
-               is_new=z["is_new"], W_cell=z["W_cell"], pairs=z["pairs"], ell=z["ell"], Z=np.zeros((0, 2)),
-               t=float(z["t"]), phase="reconstruction")
+    t = _captured_relax_input("parked_cluster_relax_input")
     p = Params(solver_max_iter=150)
     order, starts = M._link_clusters(t.pairs, t.n_fibers)
     err = np.empty(len(starts) - 1)

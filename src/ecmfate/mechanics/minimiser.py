@@ -215,7 +215,8 @@ def relax(tissue: Tissue, params: Params, nl: NeighbourLists | None = None) -> t
     3. accept z' if W_delta(z') < W_delta(z), W_delta(z') <= W_delta(z) + sigma grad W_delta.(z' - z)
        (Armijo, sigma = solver_armijo) and z' lies within the projection targets (relative
        overlap <= solver_projection_tol_factor * overlap_tol, |Psi|/L_f <= solver_link_accept_factor
-       * link_tol; the link projection itself runs only above solver_projection_trigger * link_tol); otherwise tau is halved and the step retried (down to solver_min_step_factor *
+       * link_tol; the link projection itself runs only above solver_projection_trigger *
+       link_tol); otherwise tau is halved and the step retried (down to solver_min_step_factor *
        solver_step). After an accepted step tau doubles (up to solver_step_max_factor *
        solver_step) if the decrease reached half the linear prediction at the first try, and
        halves if it was below a quarter of it.
@@ -354,6 +355,8 @@ class _Ctx:
     merit_mu: np.ndarray | None = None
     psi_cur: np.ndarray | None = None
     psi_t: np.ndarray | None = None
+    psi_cur_valid: bool = False  # psi_cur already holds Psi of the current iterate (the accepted trial's)
+    track_best: bool = True      # _accept keeps a copy of the lowest-W iterate (lbfgs returns its last)
     long_projection: np.ndarray | None = None  # per cluster: did the last trial's projection move it
     fc: np.ndarray | None = None                # further than its step? (fc: the fibres' clusters)
 
@@ -452,7 +455,9 @@ def _accept(c: _Ctx, trial) -> float:
     c.E = Et
     Ex = float(out_t[0] + out_t[1] + out_t[2])
     c.E_exact = Ex
-    if Ex < c.E_best:
+    if not c.track_best:
+        c.best_is_current = False
+    elif Ex < c.E_best:
         c.E_best = Ex
         c.best = (c.X.copy(), c.Y.copy(), c.th.copy(), ov_t, le_t, Et)
         c.best_is_current = True
@@ -576,6 +581,7 @@ def _loop_lbfgs(c: _Ctx) -> None:
       captured regular-tissue step stopped after 4 iterations at residual 0.18).
     """
     p = c.params
+    c.track_best = False  # the result is the last iterate (see the end of the loop)
     n, m = len(c.X), len(c.Y)
     # the memory approximates the reduced Hessian on the tangent space of *these* links: it is
     # carried to the next relax only while the agents and the link set (pairs and abscissae) stay
@@ -617,7 +623,8 @@ def _loop_lbfgs(c: _Ctx) -> None:
         r = np.concatenate([rX.ravel(), gTY.ravel(), gTth])
         if linked:  # the merit's multipliers and link errors at the current iterate
             c.merit_mu = c.mu.copy()
-            _links_residual(c.Y, c.th, c.pairs, c.ell, c.L, c.psi_cur)
+            if not c.psi_cur_valid:
+                _links_residual(c.Y, c.th, c.pairs, c.ell, c.L, c.psi_cur)
         if r_prev is not None:
             y = r - r_prev
             sy = float(s_prev @ y)
@@ -682,6 +689,9 @@ def _loop_lbfgs(c: _Ctx) -> None:
         _step_vector(c.X, c.Y, c.th, trial[0], trial[1], trial[2], L, s_prev)
         r_prev = r
         _accept(c, trial)
+        if linked:  # the accepted trial's Psi (computed by _try for the merit) is the new iterate's
+            c.psi_cur, c.psi_t = c.psi_t, c.psi_cur
+            c.psi_cur_valid = True
     # the stationary point of W_delta is the result (not the lowest exact W met on the way: that
     # iterate may be far from stationary; the two differ by at most W~ delta / (4 g) per shell term)
     c.best = (c.X.copy(), c.Y.copy(), c.th.copy(), 0.0, 0.0, c.E)
