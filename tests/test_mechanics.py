@@ -1075,9 +1075,13 @@ def test_lbfgs_accepts_link_errors_above_the_trigger_where_a_projection_stalls()
     out, info = M.relax(t, p)
     assert info.converged and info.residual <= p.solver_residual_rtol and info.iterations < 150
     assert info.max_link_error <= p.solver_link_accept_factor * p.link_tol and info.max_overlap <= p.overlap_tol
+    assert info.max_link_error > p.solver_projection_trigger * p.link_tol  # it used the wider bound
     # version 4's bound: the step does not converge within the cap
     _, old = M.relax(t, p.replace(solver_link_accept_factor=p.solver_projection_trigger))
     assert not old.converged and old.residual > 0.05 and info.energy < old.energy
+    # the projected gradient keeps model version 2's bound, the trigger
+    _, pg = M.relax(t, p.replace(solver_method="projected_gradient"))
+    assert pg.max_link_error <= p.solver_projection_trigger * p.link_tol
 
 
 def test_lbfgs_accepts_a_plain_armijo_decrease_where_the_merit_is_round_off():

@@ -111,8 +111,9 @@ class Params:
                                           "pure numerics: hysteresis between trigger and target keeps nearly "
                                           "degenerate link loops from being re-projected (with large moves) at "
                                           "every step")
-    solver_link_accept_factor: float = _d(0.9, "accepted iterates keep max |Psi| within this fraction of "
-                                          "link_tol * L_f (at least solver_projection_trigger)",
+    solver_link_accept_factor: float = _d(0.9, "accepted iterates of 'lbfgs' keep max |Psi| within this "
+                                          "fraction of link_tol * L_f (at least solver_projection_trigger; "
+                                          "'projected_gradient' keeps the trigger, model version 2's bound)",
                                           "pure numerics: a cluster whose projection stalls just above the "
                                           "trigger (a nearly singular loop) must still be acceptable, or every "
                                           "step that moves it fails (the fourth slow window, model version 5)")

@@ -214,9 +214,9 @@ def relax(tissue: Tissue, params: Params, nl: NeighbourLists | None = None) -> t
        Gauss-Seidel projection onto Psi = 0 (Newton-PCG fallback) and |X_i - X_j| >= R_i + R_j;
     3. accept z' if W_delta(z') < W_delta(z), W_delta(z') <= W_delta(z) + sigma grad W_delta.(z' - z)
        (Armijo, sigma = solver_armijo) and z' lies within the projection targets (relative
-       overlap <= solver_projection_tol_factor * overlap_tol, |Psi|/L_f <= solver_link_accept_factor
-       * link_tol; the link projection itself runs only above solver_projection_trigger *
-       link_tol); otherwise tau is halved and the step retried (down to solver_min_step_factor *
+       overlap <= solver_projection_tol_factor * overlap_tol, |Psi|/L_f <= solver_projection_trigger
+       * link_tol, for lbfgs solver_link_accept_factor * link_tol; the link projection itself runs
+       only above the trigger); otherwise tau is halved and the step retried (down to solver_min_step_factor *
        solver_step). After an accepted step tau doubles (up to solver_step_max_factor *
        solver_step) if the decrease reached half the linear prediction at the first try, and
        halves if it was below a quarter of it.
@@ -259,7 +259,11 @@ def relax(tissue: Tissue, params: Params, nl: NeighbourLists | None = None) -> t
     X, Y, th = t.X, t.Y, t.theta
     ov, le = _violations(X, R, Y, th, pairs, ell, L, params, nl)
     ov_ok = params.solver_projection_tol_factor * params.overlap_tol  # solver targets: accepted
-    le_ok = params.solver_link_accept_factor * params.link_tol        # iterates stay within them
+    # iterates stay within them; the projected gradient keeps model version 2's link bound (the
+    # trigger): the wider one is for lbfgs, whose per-cluster step control froze a cluster whose
+    # projection stalls between the two
+    accept = params.solver_link_accept_factor if params.solver_method == "lbfgs" else params.solver_projection_trigger
+    le_ok = accept * params.link_tol
     work = 0
     if ov > ov_ok or le > le_ok:
         # the input's energy only (its gradient is not needed), then project the start within the
