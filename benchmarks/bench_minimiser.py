@@ -13,8 +13,11 @@
    largest relative excess of the exact energy over a very tight relax (L-BFGS to residual 1e-4)
    from the same input, over the first ``--refs`` steps; and over the very tight relax continued
    from the step's own output (what the step left of the descent in its own basin: on this glassy
-   landscape the tight relax from the input may end in another local minimum, docs/performance.md).
-3. ``--protocols``: both minimisers through a whole homeostasis and an 80 t_ref reconstruction.
+   landscape the tight relax from the input may end in another local minimum, docs/performance.md);
+   and the same excess after the last of the 10 steps (the lag accumulated along the path: each stop
+   leaves part of the avalanche-like creep to the next step, docs/performance.md).
+3. ``--protocols``: both minimisers through a whole homeostasis and an 80 t_ref reconstruction, with
+   the lag of each run's final (written) state: its energy above its very tight relax.
 4. ``--inputs``: the default minimiser from every cached input (3 growth steps each): the energy
    excess depends on the start on this glassy landscape, so this gives its distribution.
 5. ``--scale16``: growth steps on the 1x and 16x states of bench_mechanics (tiled and fresh random)
@@ -109,11 +112,14 @@ def run_protocols(p: Params, steps: int, label: str) -> tuple[list[str], dict]:
     finally:
         mechanics.relax = inner
     lines = []
+    tight = p.replace(**TIGHT, solver_max_iter=20000)
     for name, wall, log, s in rows:
         a = np.array(log)
+        E_t = mechanics.relax(s, tight)[1].energy  # the written state's lag: above its very tight relax
+        lag = (mechanics.energy(s, p) - E_t) / abs(E_t)
         lines.append(f"| {label} | {name} | {wall:.1f} | {a[:, 0].sum():.1f} | {1e3 * np.median(a[:, 0]):.2f} | "
                      f"{np.median(a[:, 1]):.0f} | {np.median(a[:, 2]):.4f} / {np.percentile(a[:, 2], 99):.4f} | "
-                     f"{s.n_cells} / {s.n_fibers} / {s.n_links} |")
+                     f"{100 * lag:+.3f} | {s.n_cells} / {s.n_fibers} / {s.n_links} |")
         print(lines[-1], flush=True)
     return lines, states
 
@@ -153,8 +159,9 @@ def bench_steps(p: Params, states: dict, refs: int, steps: int = 10) -> list[str
     and warm start carried; the first ``refs`` step inputs also relaxed very tightly (the reference
     energy)."""
     lines = ["| state | method, stopping test | ms per step (median) | iterations (median) | residual median / max "
-             "| energy above the tight relax (max, %) | energy above its own tight continuation (max, %) |",
-             "|---|---|---|---|---|---|---|"]
+             "| energy above the tight relax (max, %) | energy above its own tight continuation (max, %) "
+             "| after the 10th step: above the tight relax (%) |",
+             "|---|---|---|---|---|---|---|---|"]
     prep = p.replace(solver_method="lbfgs", solver_residual_rtol=1e-3, solver_max_iter=5000)
     for name, sts in states.items():
         s0, info0 = mechanics.relax(sts[-1], prep)
@@ -169,17 +176,20 @@ def bench_steps(p: Params, states: dict, refs: int, steps: int = 10) -> list[str
                 nl = info.neighbour_lists
                 res.append(info.residual)
                 its.append(info.iterations)
-                if k < refs:  # the same input relaxed very tightly, and this step's output too
+                if k < refs or k == steps - 1:  # the same input relaxed very tightly, and this step's output too
                     ti = mechanics.relax(g, p.replace(**TIGHT))[1]
                     Et = ti.energy
                     tight_res.append(ti.residual)
-                    exc.append((info.energy - Et) / abs(Et))
                     Ec = mechanics.relax(cur, p.replace(**TIGHT))[1].energy
-                    own.append((info.energy - Ec) / abs(Ec))
+                    if k < refs:
+                        exc.append((info.energy - Et) / abs(Et))
+                        own.append((info.energy - Ec) / abs(Ec))
+                    if k == steps - 1:
+                        last = (info.energy - Et) / abs(Et)
             lines.append(f"| {name} | {label} | {1e3 * statistics.median(times[1:]):.2f} | "
                          f"{statistics.median(its[1:]):.0f} | "
                          f"{statistics.median(res):.4f} / {max(res):.4f} | {100 * max(exc):+.3f} | "
-                         f"{100 * max(own):+.3f} |")
+                         f"{100 * max(own):+.3f} | {100 * last:+.3f} |")
             print(f"   (tight references reached residuals {max(tight_res):.2g} or less)", flush=True)
             print(lines[-1], flush=True)
     return lines
@@ -285,8 +295,9 @@ def main(argv=None) -> int:
     text += bench_steps(p, states, a.refs) + [""]
     if a.protocols:
         text += ["| minimiser | run | wall (s) | in relax (s) | ms per step (median) | iterations (median) | "
-                 "residual median / 99th percentile | final cells / fibres / links |",
-                 "|---|---|---|---|---|---|---|---|"]
+                 "residual median / 99th percentile | final state above its tight relax (%) "
+                 "| final cells / fibres / links |",
+                 "|---|---|---|---|---|---|---|---|---|"]
         for label, over in (("projected_gradient (model version 2)", CONFIGS[0][1]),
                             ("lbfgs, residual 0.01 (default)", {})):
             text += run_protocols(p.replace(**over), a.steps, label)[0]

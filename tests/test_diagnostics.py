@@ -91,6 +91,12 @@ def test_density_smoothing_only_changes_nu_a(p):
 def test_new_options_leave_todays_streams_unchanged():
     d = json.loads(Params().physics_json())
     assert "homeostasis_start" not in d and "density_smoothing_length" not in d
+    # model version 5's two minimiser options (model version 6): at their defaults the random
+    # streams are version 2-4's, so projected_gradient reproduces version 2 bit for bit
+    assert "solver_link_accept_factor" not in d and "solver_residual_force_floor" not in d
+    assert json.loads(Params(solver_residual_force_floor=0.0).physics_json())["solver_residual_force_floor"] == 0.0
+    v2_keys = set(json.loads(Params(solver_method="projected_gradient").physics_json()))
+    assert v2_keys == set(d)
     assert json.loads(Params(homeostasis_start="seeded").physics_json())["homeostasis_start"] == "seeded"
     with pytest.raises(ValueError, match="homeostasis_start"):
         Params(homeostasis_start="grown")

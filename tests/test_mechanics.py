@@ -648,6 +648,21 @@ def test_trial_step_and_directional_match_reference():
     assert not M.trial_step_reference(X, Y, th, gX, gY, gth, 2e-3, 2e-2, 0.05, 0.6)[3]
 
 
+def test_metric_norm_and_merit_change_match_numpy():
+    from ecmfate.mechanics.minimiser import _merit_change
+    from ecmfate.mechanics.stationarity import _metric_norm2
+
+    rng = np.random.default_rng(7)
+    for n, m, p in ((0, 0, 0), (1, 3, 1), (190, 1600, 315), (37, 5, 1201)):
+        aX, aY, ath = rng.normal(0, 30, (n, 2)), rng.normal(0, 30, (m, 2)), rng.normal(0, 30, m)
+        w = 8.33
+        ref = float(np.sum(aX**2) + np.sum(aY**2) + w * np.sum(ath**2))
+        assert _metric_norm2(aX, aY, ath, w) == pytest.approx(ref, rel=1e-13, abs=1e-300)
+        mu, pt, pc = rng.normal(0, 1e4, (p, 2)), rng.normal(0, 1e-4, (p, 2)), rng.normal(0, 1e-4, (p, 2))
+        ref = float(np.sum(mu * (pt - pc)))
+        assert _merit_change(mu, pt, pc) == pytest.approx(ref, rel=1e-9, abs=1e-12 * max(1, p))
+
+
 def test_links_residual_and_newton_match_reference(params):
     t = _linked_tissue(params, 23)
     order, starts = M._link_clusters(t.pairs, t.n_fibers)

@@ -24,7 +24,10 @@ except PackageNotFoundError:  # running from a source tree without installation
 #: no longer blocks every step; a trial passing the plain Armijo test on W_delta is accepted even
 #: where the Lagrangian merit fails (multipliers of 1e9 on nearly singular linkages); the residual
 #: is relative to max(|grad W_delta|, solver_residual_force_floor), absolute in force-free states.
-MODEL_VERSION = "5"
+#: 6: the two options of version 5 leave the random streams unchanged at their defaults (version
+#: 2-4's draws again; projected_gradient reproduces version 2 bit for bit); the residual's norms
+#: and the merit's link term are summed by numba kernels in index order (other round-off).
+MODEL_VERSION = "6"
 
 from .params import ParameterError, Params  # noqa: E402
 from .state import Tissue  # noqa: E402

@@ -400,7 +400,8 @@ class Params:
 
     #: options added after the random streams were fixed: they enter :meth:`physics_json` only
     #: when they differ from their default, so that adding them changed no trajectory
-    ADDED_OPTIONS = ("homeostasis_start", "density_smoothing_length")
+    ADDED_OPTIONS = ("homeostasis_start", "density_smoothing_length", "solver_link_accept_factor",
+                     "solver_residual_force_floor")
 
     @classmethod
     def names(cls) -> list[str]:

@@ -117,6 +117,16 @@ def _directional(X, Y, th, Xt, Yt, tht, gX, gY, gth, L):
     return s
 
 
+@njit(cache=True)
+def _merit_change(mu, psi_t, psi_cur):
+    """mu . (Psi_trial - Psi_current), summed in link order (the Lagrangian merit's link term; twin
+    ``np.sum(mu * (psi_t - psi_cur))``)."""
+    s = 0.0
+    for p in range(mu.shape[0]):
+        s += mu[p, 0] * (psi_t[p, 0] - psi_cur[p, 0]) + mu[p, 1] * (psi_t[p, 1] - psi_cur[p, 1])
+    return s
+
+
 def trial_step_reference(X, Y, th, gX, gY, gth, tau, tau_th, max_step, half_Lf):
     """NumPy twin of :func:`_trial_step`: (Xt, Yt, tht, all finite)."""
     def cap(d):
@@ -436,7 +446,7 @@ def _try(c: _Ctx, dX, dY, dth, tau, tau_th):
         # error left within the target is worth mu.Psi of energy, which a projection back onto Psi = 0
         # must not be charged for
         _links_residual(Yt, tht, c.pairs, c.ell, c.L, c.psi_t)
-        dpsi = float(np.sum(c.merit_mu * (c.psi_t - c.psi_cur)))
+        dpsi = _merit_change(c.merit_mu, c.psi_t, c.psi_cur)
         Mt, Mc, sl = Et - dpsi, c.E, slope - dpsi
         ok = Mt < Mc and Mt <= Mc + p.solver_armijo * min(sl, 0.0)
         # or the plain Armijo test on W_delta (model version 5): on a nearly singular linkage the

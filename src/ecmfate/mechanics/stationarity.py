@@ -44,6 +44,23 @@ from .strength import cell_fiber_strength_reference
 
 
 @njit(cache=True)
+def _metric_norm2(aX, aY, ath, w):
+    """|a|_M^2 = sum aX^2 + sum aY^2 + w sum ath^2 (the metric of the minimiser; one pass, each
+    group summed in index order; the residual's norms, model version 6: np.sum's temporaries and
+    calls took 5 % of a homeostasis step). Twin: ``np.sum(aX**2) + np.sum(aY**2) + w * np.sum(ath**2)``."""
+    sx = 0.0
+    for i in range(aX.shape[0]):
+        sx += aX[i, 0] * aX[i, 0] + aX[i, 1] * aX[i, 1]
+    sy = 0.0
+    for k in range(aY.shape[0]):
+        sy += aY[k, 0] * aY[k, 0] + aY[k, 1] * aY[k, 1]
+    st = 0.0
+    for k in range(ath.shape[0]):
+        st += ath[k] * ath[k]
+    return sx + sy + w * st
+
+
+@njit(cache=True)
 def _contact_nnls(X, R, cc, L, gX, gap_tol, sweeps, rX):
     """rX = gX + sum_p lambda_p grad Phi_p minimised over lambda >= 0 by projected Gauss-Seidel
     (exact coordinate minimisation per touching pair p = (i, j), grad_Xi Phi = -u, grad_Xj Phi = +u,
@@ -106,7 +123,7 @@ def _residual(X, R, Y, th, gX, gY, gth, pairs, ell, starts, L, params: Params, n
     components removed). ``mu`` (link multipliers) is the warm start and is updated in place.
     ``nl.cell_cell`` must be valid for X."""
     w = params.solver_theta_factor
-    gn2 = float(np.sum(gX * gX) + np.sum(gY * gY) + w * np.sum(gth * gth))
+    gn2 = _metric_norm2(gX, gY, gth, w)
     if len(pairs):
         gTY, gTth = gY.copy(), gth.copy()
         if prepared is not None:  # geometry and factors of _links_prepare at th
@@ -122,7 +139,7 @@ def _residual(X, R, Y, th, gX, gY, gth, pairs, ell, starts, L, params: Params, n
         _contact_nnls(X, R, nl.cell_cell, L, gX, params.overlap_tol, 50, rX)
     else:
         rX[:] = gX
-    rn2 = float(np.sum(rX * rX) + np.sum(gTY * gTY) + w * np.sum(gTth * gTth))
+    rn2 = _metric_norm2(rX, gTY, gTth, w)
     gn2 = max(gn2, params.solver_residual_force_floor**2)  # near-force-free states: an absolute stop
     rho = math.sqrt(rn2 / gn2) if gn2 > 0.0 else 0.0
     return rho, rX, gTY, gTth
