@@ -112,7 +112,7 @@ def run_protocols(p: Params, steps: int, label: str) -> tuple[list[str], dict]:
     finally:
         mechanics.relax = inner
     lines = []
-    tight = p.replace(**TIGHT, solver_max_iter=20000)
+    tight = p.replace(**{**TIGHT, "solver_max_iter": 20000})
     for name, wall, log, s in rows:
         a = np.array(log)
         E_t = mechanics.relax(s, tight)[1].energy  # the written state's lag: above its very tight relax
