@@ -25,8 +25,9 @@ except PackageNotFoundError:  # running from a source tree without installation
 #: where the Lagrangian merit fails (multipliers of 1e9 on nearly singular linkages); the residual
 #: is relative to max(|grad W_delta|, solver_residual_force_floor), absolute in force-free states.
 #: 6: the two options of version 5 leave the random streams unchanged at their defaults (version
-#: 2-4's draws again; projected_gradient reproduces version 2 bit for bit); the residual's norms
-#: and the merit's link term are summed by numba kernels in index order (other round-off).
+#: 2-4's draws again; projected_gradient reproduces version 2's trajectories bit for bit); the
+#: residual's norms and the merit's link term are summed by numba kernels in index order (other
+#: round-off; the recorded relax_residual of projected_gradient differs by at most 2.2e-16).
 MODEL_VERSION = "6"
 
 from .params import ParameterError, Params  # noqa: E402

@@ -45,9 +45,9 @@ from .strength import cell_fiber_strength_reference
 
 @njit(cache=True)
 def _metric_norm2(aX, aY, ath, w):
-    """|a|_M^2 = sum aX^2 + sum aY^2 + w sum ath^2 (the metric of the minimiser; one pass, each
-    group summed in index order; the residual's norms, model version 6: np.sum's temporaries and
-    calls took 5 % of a homeostasis step). Twin: ``np.sum(aX**2) + np.sum(aY**2) + w * np.sum(ath**2)``."""
+    """|a|_M^2 = sum aX^2 + sum aY^2 + w sum ath^2 (the metric of the minimiser; each group summed
+    in index order, without temporaries; model version 6, before which three np.sum calls over
+    squared copies made each norm). Twin: ``np.sum(aX**2) + np.sum(aY**2) + w * np.sum(ath**2)``."""
     sx = 0.0
     for i in range(aX.shape[0]):
         sx += aX[i, 0] * aX[i, 0] + aX[i, 1] * aX[i, 1]
