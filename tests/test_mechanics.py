@@ -1156,3 +1156,36 @@ def test_lbfgs_relaxes_a_captured_input_whose_cluster_sits_at_the_trigger():
     assert info.converged and info.residual <= p.solver_residual_rtol
     assert info.iterations < 150 and info.backtracks < 100
     assert info.max_link_error <= p.link_tol and info.max_overlap <= p.overlap_tol
+
+
+def test_projection_guard_refactors_a_cluster_whose_pivot_is_round_off(params):
+    """Regression (found by the model version 6 grid): regular tissue, nu_f* 1, P_f 0.4, nu_D* 1, seed
+    1, the step at t = 43.7 stopped after 3 iterations at residual 257. tests/data/round_off_pivot_state
+    is that step's output (190 cells, 1465 fibres, 850 links). A cluster of 22 links on 16 fibres has
+    three exactly redundant links and a nearly singular direction (eigenvalues of J M J^T down to
+    1e-13 of the largest); its Cholesky factor keeps a pivot at round-off level, and the "projected"
+    gradient has M-norm 75 000 against the gradient's 332, which no exact projection can produce.
+    With solver_projection_guard the cluster is factored again with a larger pivot threshold."""
+    t = _captured_relax_input("round_off_pivot_state")
+    p = Params()
+    assert M.stationarity_residual(t, p) > 100.0  # the garbage projection
+    q = p.replace(solver_projection_guard=True)
+    rho = M.stationarity_residual(t, q)
+    assert rho < 0.1
+    out, info = M.relax(t, q)
+    assert info.converged and info.residual <= q.solver_residual_rtol and info.iterations < 50
+    _, old = M.relax(t, p)
+    assert old.residual > 100.0  # without the guard no step length is accepted from there
+    # where the dense solve is accurate (a nearly flat rhombus, sigma_min ~ 1e-6) the guard changes nothing
+    Y, th, pairs, ell = _rhombus(1e-6)
+    order, starts = M._link_clusters(pairs, 4)
+    w = params.solver_theta_factor
+    rng = np.random.default_rng(3)
+    gY, gth = rng.normal(size=(4, 2)), rng.normal(size=4)
+    res = []
+    for guard in (False, True):
+        a = (gY.copy(), gth.copy(), np.zeros((4, 2)))
+        M._tangent_links(th, pairs, ell, w, *a, 1e-5, 1000, starts, M.DIRECT_MAX_LINKS, guard)
+        res.append(a)
+    for x, y in zip(*res):
+        assert np.array_equal(x, y)

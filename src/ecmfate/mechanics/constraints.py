@@ -335,10 +335,10 @@ NEWTON_STALL_RTOL = 1e-3
 
 
 @njit(cache=True)
-def _links_factor(links, ell, pk, pm, w_th, a, e, N, Lc, keep):
+def _links_factor(links, ell, pk, pm, w_th, a, e, N, Lc, keep, tau=1e-14):
     """Dense Cholesky factor Lc (and pivot flags keep) of J M J^T (2 n_links square) for the links
-    a..e-1 of one cluster, for :func:`_links_chol_solve`: (J M J^T) lam = b. Pivots below 1e-14 of
-    the largest diagonal entry are dropped (their lam component set to 0: a redundant link loop,
+    a..e-1 of one cluster, for :func:`_links_chol_solve`: (J M J^T) lam = b. Pivots below ``tau``
+    (1e-14) of the largest diagonal entry are dropped (their lam component set to 0: a redundant link loop,
     where the system is singular but consistent).
     Accurate to rounding (~ eps cond(J M J^T)) also on nearly singular linkages, where CG on the
     normal equations stops with a large error in J^T lam. The 2 x 2 block of links c, c' is
@@ -387,7 +387,7 @@ def _links_factor(links, ell, pk, pm, w_th, a, e, N, Lc, keep):
         dj = N[j, j]
         for q in range(j):
             dj -= Lc[j, q] * Lc[j, q]
-        if dj <= 1e-14 * dmax:
+        if dj <= tau * dmax:
             keep[j] = False
             for i in range(j, n):
                 Lc[i, j] = 0.0
@@ -556,9 +556,34 @@ def _links_prepare(theta, links, ell, w_th, starts, max_direct):
 
 
 @njit(cache=True)
-def _tangent_links_prepared(links, ell, w_th, gY, gth, mu, rtol, max_cg, starts, pk, pm, P, F, fo, K, ko):
+def _projection_removes_within(links, gY, gth, w_th, b, mu, a, e, stamp, q):
+    """The test of solver_projection_guard for the links a..e-1 of cluster q: an exact projection
+    g_T = g - J^T mu, (J M J^T) mu = b = J M g, removes |g|_M^2 - |g_T|_M^2 = mu.b, which lies in
+    [0, |g_q|_M^2], g_q the vector on the cluster's fibres (marked in ``stamp`` with q). True when
+    -1e-9 |g_q|_M^2 <= mu.b <= (1 + 1e-9) |g_q|_M^2."""
+    mb = 0.0
+    for c in range(a, e):
+        mb += mu[c, 0] * b[c, 0] + mu[c, 1] * b[c, 1]
+    g2 = 0.0
+    for c in range(a, e):
+        for u in range(2):
+            k = links[c, u]
+            if stamp[k] != q:
+                stamp[k] = q
+                g2 += gY[k, 0] * gY[k, 0] + gY[k, 1] * gY[k, 1] + w_th * gth[k] * gth[k]
+    return -1e-9 * g2 <= mb <= (1.0 + 1e-9) * g2
+
+
+@njit(cache=True)
+def _tangent_links_prepared(links, ell, w_th, gY, gth, mu, rtol, max_cg, starts, pk, pm, P, F, fo, K, ko,
+                            guard=False):
     """:func:`_tangent_links` with the geometry and factors of :func:`_links_prepare` (single links
-    in closed form, factored clusters by their Cholesky factor, the others by PCG)."""
+    in closed form, factored clusters by their Cholesky factor, the others by PCG).
+
+    ``guard`` (solver_projection_guard): a factored cluster whose solve fails
+    :func:`_projection_removes_within` (impossible for an exact projection; it happens where the
+    Cholesky factor kept a pivot at round-off level, on a cluster with nearly dependent links) is
+    factored again with pivot thresholds 1e-12, 1e-10, ... (up to 1e-6) and solved again."""
     nl = links.shape[0]
     m = gY.shape[0]
     b = np.empty((nl, 2))
@@ -577,6 +602,7 @@ def _tangent_links_prepared(links, ell, w_th, gY, gth, mu, rtol, max_cg, starts,
         nmax = max(nmax, 2 * (starts[q + 1] - starts[q]))
     y = np.empty(nmax)
     x = np.empty(nmax)
+    stamp = np.full(m, -1, np.int64)
     it = 0
     for q in range(starts.shape[0] - 1):
         a0 = starts[q]
@@ -587,6 +613,15 @@ def _tangent_links_prepared(links, ell, w_th, gY, gth, mu, rtol, max_cg, starts,
         elif fo[q] >= 0:
             n = 2 * (e0 - a0)
             _links_chol_solve(b, mu, a0, e0, F[fo[q]:fo[q] + n * n].reshape((n, n)), K[ko[q]:ko[q] + n], y, x)
+            tau = 1e-14
+            while guard and tau < 1e-6 and not _projection_removes_within(links, gY, gth, w_th, b, mu, a0, e0,
+                                                                            stamp, q):
+                tau *= 100.0
+                Nq = np.empty((n, n))
+                Lq = np.zeros((n, n))
+                Kq = np.ones(n, np.bool_)
+                _links_factor(links, ell, pk, pm, w_th, a0, e0, Nq, Lq, Kq, tau)
+                _links_chol_solve(b, mu, a0, e0, Lq, Kq, y, x)
         else:
             it += _links_pcg(links, ell, pk, pm, P, w_th, b, mu, rtol * bmax, max_cg, vY, vth, r, z, d, Ad,
                              a0, e0, 0.0)
@@ -604,15 +639,16 @@ def _tangent_links_prepared(links, ell, w_th, gY, gth, mu, rtol, max_cg, starts,
 
 
 @njit(cache=True)
-def _tangent_links(theta, links, ell, w_th, gY, gth, mu, rtol, max_cg, starts, max_direct=0):
+def _tangent_links(theta, links, ell, w_th, gY, gth, mu, rtol, max_cg, starts, max_direct=0, guard=False):
     """Project the gradient onto the tangent space of the link constraints (in place):
     g <- g - J^T mu with (J M J^T) mu = J M g, so that the step -M g satisfies J (M g) = 0 up to
     the CG residual (<= rtol max_c |(J M g)_c|). mu (the link multipliers) is the initial guess
     and is returned updated. Links grouped by cluster. With max_direct > 0 the clusters of at most
     that many links are solved exactly (:func:`_links_prepare`); with 0, all by PCG. Returns the
-    number of CG iterations."""
+    number of CG iterations. ``guard``: see :func:`_tangent_links_prepared`."""
     pk, pm, P, F, fo, K, ko = _links_prepare(theta, links, ell, w_th, starts, max_direct)
-    return _tangent_links_prepared(links, ell, w_th, gY, gth, mu, rtol, max_cg, starts, pk, pm, P, F, fo, K, ko)
+    return _tangent_links_prepared(links, ell, w_th, gY, gth, mu, rtol, max_cg, starts, pk, pm, P, F, fo, K, ko,
+                                   guard)
 
 
 # ---- NumPy / Python twins of the constraint kernels (slow, obvious; compared in the tests)

@@ -657,7 +657,8 @@ def _loop_lbfgs(c: _Ctx) -> None:
             if linked:  # keep the step in the tangent space of the links: d <- M P_T M^-1 d
                 dth /= w_th
                 c.cg_total += _tangent_links_prepared(c.pairs, c.ell, w_th, dY, dth, mu_d, p.solver_cg_rtol,
-                                                      p.solver_cg_max_iter, c.starts, *c.prepared)
+                                                      p.solver_cg_max_iter, c.starts, *c.prepared,
+                                                      p.solver_projection_guard)
                 dth *= w_th
             alpha = 1.0
             # the quasi-Newton step gets 8 halvings (and at most MAX_QN_TRIALS trials, the per-cluster

@@ -128,10 +128,10 @@ def _residual(X, R, Y, th, gX, gY, gth, pairs, ell, starts, L, params: Params, n
         gTY, gTth = gY.copy(), gth.copy()
         if prepared is not None:  # geometry and factors of _links_prepare at th
             _tangent_links_prepared(pairs, ell, w, gTY, gTth, mu, params.solver_cg_rtol, params.solver_cg_max_iter,
-                                    starts, *prepared)
+                                    starts, *prepared, params.solver_projection_guard)
         else:
             _tangent_links(th, pairs, ell, w, gTY, gTth, mu, params.solver_cg_rtol, params.solver_cg_max_iter,
-                           starts, max_direct)
+                           starts, max_direct, params.solver_projection_guard)
     else:
         gTY, gTth = gY, gth
     rX = np.empty_like(gX)
