@@ -44,7 +44,7 @@ for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):  # one
 
 import numpy as np  # noqa: E402
 
-from ecmfate import mechanics, protocols  # noqa: E402
+from ecmfate import MODEL_VERSION, mechanics, protocols  # noqa: E402
 from ecmfate.params import Params  # noqa: E402
 
 OUT = Path(__file__).parent / "out"
@@ -129,17 +129,18 @@ def capture(p: Params, steps: int) -> dict:
     seed 1, nu_f* 2, P_f 0.5): the relax inputs of ``steps`` consecutive steps there (cached in
     benchmarks/out/minimiser_states.pkl)."""
     path = OUT / "minimiser_states.pkl"
+    q = p.replace(t_reconstruction=6.0, **CONFIGS[0][1])
+    key = (MODEL_VERSION, q.physics_json())  # a cache from another model version or stream key is stale
     if path.exists():
         with open(path, "rb") as f:
             got = pickle.load(f)
-        if len(got["homeostasis"]) >= steps:
-            return got
-    q = p.replace(t_reconstruction=6.0, **CONFIGS[0][1])
+        if isinstance(got, dict) and got.get("key") == key and len(got["states"]["homeostasis"]) >= steps:
+            return got["states"]
     got = run_protocols(q, steps, "projected_gradient")[1]
     got = {"homeostasis": got["homeostasis (end)"], "reconstruction": got["reconstruction (t = 5)"]}
     OUT.mkdir(exist_ok=True)
     with open(path, "wb") as f:
-        pickle.dump(got, f)
+        pickle.dump({"key": key, "states": got}, f)
     return got
 
 
