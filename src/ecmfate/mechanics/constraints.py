@@ -556,14 +556,9 @@ def _links_prepare(theta, links, ell, w_th, starts, max_direct):
 
 
 @njit(cache=True)
-def _projection_removes_within(links, gY, gth, w_th, b, mu, a, e, stamp, q):
-    """The test of solver_projection_guard for the links a..e-1 of cluster q: an exact projection
-    g_T = g - J^T mu, (J M J^T) mu = b = J M g, removes |g|_M^2 - |g_T|_M^2 = mu.b, which lies in
-    [0, |g_q|_M^2], g_q the vector on the cluster's fibres (marked in ``stamp`` with q). True when
-    -1e-9 |g_q|_M^2 <= mu.b <= (1 + 1e-9) |g_q|_M^2."""
-    mb = 0.0
-    for c in range(a, e):
-        mb += mu[c, 0] * b[c, 0] + mu[c, 1] * b[c, 1]
+def _cluster_norm2(links, gY, gth, w_th, a, e, stamp, q):
+    """|g_q|_M^2 over the fibres of the links a..e-1 of cluster q (each fibre once: marked in
+    ``stamp`` with q)."""
     g2 = 0.0
     for c in range(a, e):
         for u in range(2):
@@ -571,6 +566,18 @@ def _projection_removes_within(links, gY, gth, w_th, b, mu, a, e, stamp, q):
             if stamp[k] != q:
                 stamp[k] = q
                 g2 += gY[k, 0] * gY[k, 0] + gY[k, 1] * gY[k, 1] + w_th * gth[k] * gth[k]
+    return g2
+
+
+@njit(cache=True)
+def _projection_removes_within(b, mu, a, e, g2):
+    """The test of solver_projection_guard for the links a..e-1 of one cluster: an exact projection
+    g_T = g - J^T mu, (J M J^T) mu = b = J M g, removes |g|_M^2 - |g_T|_M^2 = mu.b, which lies in
+    [0, g2], g2 = |g_q|_M^2 on the cluster's fibres (:func:`_cluster_norm2`). True when
+    -1e-9 g2 <= mu.b <= (1 + 1e-9) g2."""
+    mb = 0.0
+    for c in range(a, e):
+        mb += mu[c, 0] * b[c, 0] + mu[c, 1] * b[c, 1]
     return -1e-9 * g2 <= mb <= (1.0 + 1e-9) * g2
 
 
@@ -614,8 +621,8 @@ def _tangent_links_prepared(links, ell, w_th, gY, gth, mu, rtol, max_cg, starts,
             n = 2 * (e0 - a0)
             _links_chol_solve(b, mu, a0, e0, F[fo[q]:fo[q] + n * n].reshape((n, n)), K[ko[q]:ko[q] + n], y, x)
             tau = 1e-14
-            while guard and tau < 1e-6 and not _projection_removes_within(links, gY, gth, w_th, b, mu, a0, e0,
-                                                                            stamp, q):
+            g2 = _cluster_norm2(links, gY, gth, w_th, a0, e0, stamp, q) if guard else 0.0
+            while guard and tau < 1e-6 and not _projection_removes_within(b, mu, a0, e0, g2):
                 tau *= 100.0
                 Nq = np.empty((n, n))
                 Lq = np.zeros((n, n))
