@@ -609,7 +609,7 @@ def _tangent_links_prepared(links, ell, w_th, gY, gth, mu, rtol, max_cg, starts,
         nmax = max(nmax, 2 * (starts[q + 1] - starts[q]))
     y = np.empty(nmax)
     x = np.empty(nmax)
-    stamp = np.full(m, -1, np.int64)
+    stamp = np.full(m if guard else 0, -1, np.int64)  # fibre marks of _cluster_norm2 (guard only)
     it = 0
     for q in range(starts.shape[0] - 1):
         a0 = starts[q]
