@@ -1,6 +1,6 @@
 """Benchmark of the minimisers of ``mechanics.relax`` (issue 12) at paper size, one core.
 
-    python benchmarks/bench_minimiser.py [--steps 12] [--refs 3] [--protocols] [--inputs] [--scale16]
+    python benchmarks/bench_minimiser.py [--steps 12] [--refs 3] [--repeats 3] [--protocols] [--inputs] [--scale16]
 
 1. States: a paper-size homeostasis (regular tissue, seed 1) and the first 6 t_ref of a
    reconstruction (nu_f* 2, P_f 0.5, as ``bench_protocols.py``), model version 2's minimiser (projected
@@ -9,7 +9,8 @@
 2. Each state is relaxed to a stationary point (L-BFGS to residual 1e-3, not timed); then, for each
    method x tolerance, 10 growth steps (R^3 += 7e-4, one time step of cell growth) along the method's
    own path, lists and warm start carried as in the protocols: median ms per step (first step left
-   out), median iterations, median / largest relative KKT residual (``RelaxInfo.residual``), and the
+   out; each step's time the best of ``--repeats`` runs of the deterministic path), median
+   iterations, median / largest relative KKT residual (``RelaxInfo.residual``), and the
    largest relative excess of the exact energy over a very tight relax (L-BFGS to residual 1e-4)
    from the same input, over the first ``--refs`` steps; and over the very tight relax continued
    from the step's own output (what the step left of the descent in its own basin: on this glassy
@@ -23,7 +24,8 @@
 5. ``--scale16``: growth steps on the 1x and 16x states of bench_mechanics (tiled and fresh random)
    with L-BFGS at residual 0.01, and the cost ratio.
 
-Wall clock on one core (numba kernels are serial); the machine may be shared: medians.
+Wall clock on one core (numba kernels are serial); the machine may be shared: medians over the steps,
+each step the best of its repeats (the growth paths of 2 and 4; the protocols and 5 run once).
 Writes benchmarks/out/minimiser.md.
 """
 
@@ -154,11 +156,34 @@ def growth_step(cur, q: Params, nl):
     return g, out, info, time.perf_counter() - t0
 
 
-def bench_steps(p: Params, states: dict, refs: int, steps: int = 10) -> list[str]:
+def timed_path(start, q: Params, steps: int, repeats: int):
+    """``steps`` growth steps from ``start`` (lists and warm start carried), run ``repeats`` times:
+    the path is deterministic (checked: the same iterations each time), so each step's wall time
+    is its minimum over the repeats (timeit's rule: the machine's noise only ever adds). Returns
+    (wall seconds per step, [(relax input, output, RelaxInfo)] of the first run)."""
+    best, path, its0 = None, None, None
+    for _ in range(repeats):
+        nl, cur, times, run = None, start, [], []
+        for _ in range(steps):
+            g, cur, info, dt = growth_step(cur, q, nl)
+            nl = info.neighbour_lists
+            times.append(dt)
+            run.append((g, cur, info))
+        its = [r[2].iterations for r in run]
+        if path is None:
+            best, path, its0 = times, run, its
+        else:
+            if its != its0:
+                raise RuntimeError(f"the growth path is not deterministic: iterations {its} vs {its0}")
+            best = [min(a, b) for a, b in zip(best, times)]
+    return best, path
+
+
+def bench_steps(p: Params, states: dict, refs: int, steps: int = 10, repeats: int = 3) -> list[str]:
     """From each captured state, first relaxed to a stationary point (L-BFGS, residual 1e-3, not
     timed), ``steps`` growth steps R^3 += 7e-4 (one time step of cell growth) with each method, lists
-    and warm start carried; the first ``refs`` step inputs also relaxed very tightly (the reference
-    energy)."""
+    and warm start carried (timed by :func:`timed_path`: the best of ``repeats`` runs); the first
+    ``refs`` step inputs also relaxed very tightly (the reference energy)."""
     lines = ["| state | method, stopping test | ms per step (median) | iterations (median) | residual median / max "
              "| energy above the tight relax (max, %) | energy above its own tight continuation (max, %) "
              "| after the 10th step: above the tight relax (%) |",
@@ -169,12 +194,9 @@ def bench_steps(p: Params, states: dict, refs: int, steps: int = 10) -> list[str
         print(f"{name}: prepared, residual {info0.residual:.2g}, {info0.iterations} iterations", flush=True)
         for label, over in CONFIGS:
             q = p.replace(**over)
-            nl, times, res, its, exc, tight_res, own = None, [], [], [], [], [], []
-            cur = mechanics.relax(s0, q)[0]
-            for k in range(steps):  # growth steps along the method's own path
-                g, cur, info, dt = growth_step(cur, q, nl)
-                times.append(dt)
-                nl = info.neighbour_lists
+            res, its, exc, tight_res, own = [], [], [], [], []
+            times, path = timed_path(mechanics.relax(s0, q)[0], q, steps, repeats)
+            for k, (g, cur, info) in enumerate(path):  # growth steps along the method's own path
                 res.append(info.residual)
                 its.append(info.iterations)
                 if k < refs or k == steps - 1:  # the same input relaxed very tightly, and this step's output too
@@ -196,7 +218,7 @@ def bench_steps(p: Params, states: dict, refs: int, steps: int = 10) -> list[str
     return lines
 
 
-def bench_inputs(p: Params, states: dict, steps: int = 3) -> list[str]:
+def bench_inputs(p: Params, states: dict, steps: int = 3, repeats: int = 3) -> list[str]:
     """The default minimiser from *every* cached relax input, not only the last: each input relaxed
     to a stationary point (L-BFGS, residual 1e-3, not timed), then ``steps`` growth steps, each
     compared with the very tight relax from its input and with the one continued from its output.
@@ -211,12 +233,9 @@ def bench_inputs(p: Params, states: dict, steps: int = 3) -> list[str]:
     for name, sts in states.items():
         exc_all, own_all = [], []
         for i, st in enumerate(sts):
-            cur = mechanics.relax(mechanics.relax(st, prep)[0], p)[0]
-            nl, times, its, res, exc, own = None, [], [], [], [], []
-            for _ in range(steps):
-                g, cur, info, dt = growth_step(cur, p, nl)
-                times.append(dt)
-                nl = info.neighbour_lists
+            times, path = timed_path(mechanics.relax(mechanics.relax(st, prep)[0], p)[0], p, steps, repeats)
+            its, res, exc, own = [], [], [], []
+            for g, cur, info in path:
                 its.append(info.iterations)
                 res.append(info.residual)
                 Et = mechanics.relax(g, tight)[1].energy
@@ -283,6 +302,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--steps", type=int, default=12)
     ap.add_argument("--refs", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=3,
+                    help="runs of each timed growth path; a step's time is its best (default 3)")
     ap.add_argument("--protocols", action="store_true", help="also run both minimisers through the protocols")
     ap.add_argument("--scale16", action="store_true")
     ap.add_argument("--inputs", action="store_true",
@@ -293,7 +314,7 @@ def main(argv=None) -> int:
     text = ["# Minimiser benchmark", "",
             f"Machine: {platform.machine()}, {os.cpu_count()} cores (shared with other jobs), one numba thread.", ""]
     states = capture(p, a.steps)
-    text += bench_steps(p, states, a.refs) + [""]
+    text += bench_steps(p, states, a.refs, repeats=a.repeats) + [""]
     if a.protocols:
         text += ["| minimiser | run | wall (s) | in relax (s) | ms per step (median) | iterations (median) | "
                  "residual median / 99th percentile | final state above its tight relax (%) "
@@ -303,7 +324,7 @@ def main(argv=None) -> int:
                             ("lbfgs, residual 0.01 (default)", {})):
             text += run_protocols(p.replace(**over), a.steps, label)[0]
     if a.inputs:
-        text += bench_inputs(p, states) + [""]
+        text += bench_inputs(p, states, repeats=a.repeats) + [""]
     if a.scale16:
         text += bench_scale16(p, [("lbfgs, residual 0.01", CONFIGS[3][1])]) + [""]
     OUT.mkdir(exist_ok=True)

@@ -14,6 +14,7 @@ from ..neighbours import pairs_within
 from ..params import Params
 from ..state import Tissue, minimal_image, wrap_positions
 from .neighbour_lists import NeighbourLists, _rebuild, update_neighbour_lists
+from .periodic import image
 
 
 @njit(cache=True)
@@ -25,8 +26,8 @@ def _cell_overlaps(X, R, cc, L):
         j = cc[p, 1]
         dx = X[j, 0] - X[i, 0]
         dy = X[j, 1] - X[i, 1]
-        dx -= L * math.floor(dx / L + 0.5)
-        dy -= L * math.floor(dy / L + 0.5)
+        dx = image(dx, L)
+        dy = image(dy, L)
         s = R[i] + R[j]
         if s <= 0.0:
             continue
@@ -50,8 +51,8 @@ def _project_cells_kernel(X, R, cc, L, tol, max_sweeps):
             j = cc[p, 1]
             dx = X[j, 0] - X[i, 0]
             dy = X[j, 1] - X[i, 1]
-            dx -= L * math.floor(dx / L + 0.5)
-            dy -= L * math.floor(dy / L + 0.5)
+            dx = image(dx, L)
+            dy = image(dy, L)
             s = R[i] + R[j]
             dist = math.sqrt(dx * dx + dy * dy)
             ov = s - dist
@@ -79,8 +80,8 @@ def _link_error(Y, theta, links, ell, L, c):
     m = links[c, 1]
     dx = Y[k, 0] - Y[m, 0]
     dy = Y[k, 1] - Y[m, 1]
-    dx -= L * math.floor(dx / L + 0.5)
-    dy -= L * math.floor(dy / L + 0.5)
+    dx = image(dx, L)
+    dy = image(dy, L)
     px = dx + ell[c, 0] * math.cos(theta[k]) - ell[c, 1] * math.cos(theta[m])
     py = dy + ell[c, 0] * math.sin(theta[k]) - ell[c, 1] * math.sin(theta[m])
     return px, py
@@ -869,12 +870,14 @@ def _violations(X, R, Y, theta, pairs, ell, L, params: Params, nl: NeighbourList
 
 
 def _project(X, R, Y, theta, pairs, ell, L, params: Params, nl: NeighbourLists, starts, initial: bool = False,
-             per_cluster: bool = False):
+             per_cluster: bool = False, psi=None):
     """Project (in place) onto the constraints, to solver_projection_tol_factor times the
     tolerances: links by Gauss-Seidel sweeps, then Newton-PCG if the sweeps stall (redundant
     link loops); cells by Gauss-Seidel sweeps, rebuilding the lists when cells moved too far.
     The link projection runs when max |Psi| exceeds solver_projection_trigger * link_tol * L_f
-    (with ``per_cluster``, on the clusters above that only).
+    (with ``per_cluster``, on the clusters above that only). With ``psi`` ((n_links, 2)), also
+    psi[c] = Psi_c of the returned configuration (the link errors that decide whether to project
+    are those values when no link is projected: one pass over the links instead of two).
     Returns (GS sweeps + Newton-CG iterations, max relative overlap, max |Psi| / L_f)."""
     w_th = params.solver_theta_factor
     f = params.solver_projection_tol_factor
@@ -882,12 +885,15 @@ def _project(X, R, Y, theta, pairs, ell, L, params: Params, nl: NeighbourLists, 
     le = 0.0
     if len(pairs):
         tol_l = f * params.link_tol * params.L_f
-        le = _link_errors_max(Y, theta, pairs, ell, L)
+        # max |Psi_c|: the same numbers either way (_links_residual also stores each Psi_c)
+        le = _link_errors_max(Y, theta, pairs, ell, L) if psi is None else _links_residual(Y, theta, pairs, ell, L, psi)
+        moved = False  # did a link projection run (then Psi is computed anew for psi)
         trigger = params.solver_projection_trigger * params.link_tol * params.L_f
         trig = trigger if per_cluster else 0.0
         if le > trigger:
             s, le = _project_links_gs(Y, theta, pairs, ell, L, w_th, tol_l, params.solver_gs_sweeps, starts, trig)
             work += s
+            moved = True
         if per_cluster and le > trig:
             # Newton-PCG on the clusters that Gauss-Seidel left above the trigger, only them
             idx, sub_starts = _clusters_above(Y, theta, pairs, ell, L, starts, trig)
@@ -896,12 +902,16 @@ def _project(X, R, Y, theta, pairs, ell, L, params: Params, nl: NeighbourLists, 
                                               NEWTON_STALL_RTOL)
             work += nn + cg
             le = _link_errors_max(Y, theta, pairs, ell, L)
+            moved = True
         # Newton only when Gauss-Seidel stalls above the tolerance (or, for the start, the trigger):
         # on a nearly degenerate link loop it may move the fibres far
         if le > (params.solver_projection_trigger if initial else 1.0) * params.link_tol * params.L_f:
             nn, cg, le = _project_links_newton(Y, theta, pairs, ell, L, w_th, tol_l,
                                                params.solver_projection_iter, params.solver_cg_max_iter, starts)
             work += nn + cg
+            moved = True
+        if psi is not None and moved:
+            _links_residual(Y, theta, pairs, ell, L, psi)
     tol_c = f * params.overlap_tol
     ov = 0.0
     for _ in range(100):

@@ -16,6 +16,7 @@ from numba import njit
 from ..params import Params
 from ..state import Tissue, minimal_image
 from .neighbour_lists import NeighbourLists, update_neighbour_lists
+from .periodic import image_scaled
 from .strength import cell_fiber_strength, cell_fiber_strength_reference
 
 
@@ -59,6 +60,25 @@ def _term(rx, ry, ox, oy, half, g, s, delta):
     return w, wd, c, upx + umx, upy + umy, vt
 
 
+#: relative margin of :func:`_outside_support`: a point it rejects has d - (g + delta) of at least
+#: about 1e-9 (g + delta), a million times the round-off of d itself
+ELLIPSE_MARGIN = 1e-8
+
+
+@njit(cache=True)
+def _outside_support(rx, ry, ox, oy, a2, b2):
+    """True when r = X - Y lies outside the ellipse d(r) = |r + L_f/2 omega| + |r - L_f/2 omega| =
+    g + delta (foci at the fibre tips, semi-axes a = (g + delta)/2 along omega and b,
+    b^2 = a^2 - L_f^2/4) by more than ELLIPSE_MARGIN: u^2/a^2 + v^2/b^2 > 1 + margin with
+    u = r.omega, v = r.omega_perp. Such a term is 0 (it lies beyond the smoothed support), so the
+    kernel skips it without the two square roots of :func:`_term`; the margin keeps every term
+    that :func:`_term` itself could count, so the energy and gradient are the same bit for bit
+    (model version 6, 2026-12-17)."""
+    u = rx * ox + ry * oy
+    v = ry * ox - rx * oy
+    return u * u * b2 + v * v * a2 > a2 * b2 * (1.0 + ELLIPSE_MARGIN)
+
+
 @njit(cache=True)
 def _energy_grad_kernel(X, R, Y, theta, Wk, cf, ff, ff_on, links, L, L_f, d0, W_ff, c1,
                         ff_factor, al_factor, delta, want_grad, gX, gY, gth, out):
@@ -77,11 +97,16 @@ def _energy_grad_kernel(X, R, Y, theta, Wk, cf, ff, ff_on, links, L, L_f, d0, W_
         ox[k] = math.cos(theta[k])
         oy[k] = math.sin(theta[k])
     gc = np.empty(n)
+    a2c = np.empty(n)  # the squared semi-axes of each cell's (smoothed) support ellipse
+    b2c = np.empty(n)
     for i in range(n):
         de = d0 + R[i]
         gc[i] = 2.0 * math.sqrt(half * half + de * de)
+        a2c[i] = 0.25 * (gc[i] + delta) * (gc[i] + delta)
+        b2c[i] = a2c[i] - half * half
     g_ff = 2.0 * math.sqrt(half * half + 4.0 * d0 * d0)
     a2_ff = 0.25 * (g_ff + delta) * (g_ff + delta)
+    b2_ff = a2_ff - half * half
     s_ff = ff_factor * W_ff / g_ff
     e_cf = 0.0
     e_ff = 0.0
@@ -94,10 +119,12 @@ def _energy_grad_kernel(X, R, Y, theta, Wk, cf, ff, ff_on, links, L, L_f, d0, W_
         k = cf[p, 1]
         rx = X[i, 0] - Y[k, 0]
         ry = X[i, 1] - Y[k, 1]
-        rx -= L * math.floor(rx * invL + 0.5)
-        ry -= L * math.floor(ry * invL + 0.5)
+        rx = image_scaled(rx, L, invL)
+        ry = image_scaled(ry, L, invL)
         g = gc[i]
-        if rx * rx + ry * ry > 0.25 * (g + delta) * (g + delta):  # support within |r| <= (g + delta)/2
+        if rx * rx + ry * ry > a2c[i]:  # support within |r| <= (g + delta)/2
+            continue
+        if _outside_support(rx, ry, ox[k], oy[k], a2c[i], b2c[i]):
             continue
         w, wd, c, ux, uy, vt = _term(rx, ry, ox[k], oy[k], half, g, Wk[k] / g, delta)
         if c == 0.0:
@@ -119,12 +146,14 @@ def _energy_grad_kernel(X, R, Y, theta, Wk, cf, ff, ff_on, links, L, L_f, d0, W_
         f = ff[p, 1]
         rx = Y[k, 0] - Y[f, 0]
         ry = Y[k, 1] - Y[f, 1]
-        rx -= L * math.floor(rx * invL + 0.5)
-        ry -= L * math.floor(ry * invL + 0.5)
+        rx = image_scaled(rx, L, invL)
+        ry = image_scaled(ry, L, invL)
         if rx * rx + ry * ry > a2_ff:
             continue
         # term A: point Y_k, fibre f (r = Y_k - Y_f)
-        w, wd, c, ux, uy, vt = _term(rx, ry, ox[f], oy[f], half, g_ff, s_ff, delta)
+        c = 0.0
+        if not _outside_support(rx, ry, ox[f], oy[f], a2_ff, b2_ff):
+            w, wd, c, ux, uy, vt = _term(rx, ry, ox[f], oy[f], half, g_ff, s_ff, delta)
         if c != 0.0:
             e_ff += w
             e_sm += wd
@@ -136,7 +165,9 @@ def _energy_grad_kernel(X, R, Y, theta, Wk, cf, ff, ff_on, links, L, L_f, d0, W_
                 gY[f, 1] += c * uy
                 gth[f] -= c * vt
         # term B: point Y_f, fibre k (r = Y_f - Y_k)
-        w, wd, c, ux, uy, vt = _term(-rx, -ry, ox[k], oy[k], half, g_ff, s_ff, delta)
+        c = 0.0
+        if not _outside_support(rx, ry, ox[k], oy[k], a2_ff, b2_ff):
+            w, wd, c, ux, uy, vt = _term(-rx, -ry, ox[k], oy[k], half, g_ff, s_ff, delta)
         if c != 0.0:
             e_ff += w
             e_sm += wd

@@ -24,6 +24,7 @@ from .constraints import (
 )
 from .energy import _eval
 from .neighbour_lists import NeighbourLists, _rebuild, update_neighbour_lists
+from .periodic import image
 from .stationarity import _residual
 from .strength import cell_fiber_strength
 
@@ -44,10 +45,14 @@ class RelaxInfo:
     (otherwise :class:`RelaxError` is raised). ``projection_work`` counts Gauss-Seidel sweeps
     plus Newton/CG iterations of the projections, ``cg_iterations`` the CG iterations of the
     tangent-space projections of the gradient. ``residual`` is the relative KKT residual of the
-    returned state (:mod:`.stationarity`; the time series' ``relax_residual``)."""
+    returned state (:mod:`.stationarity`; the time series' ``relax_residual``). ``energy_start``
+    is W of the input; where the input had to be projected onto the constraints first (every
+    growth step) the minimiser never evaluates it, and it is computed on first access (one energy
+    evaluation, the same value bit for bit; model version 6, 2026-12-17: it cost 3 % of a
+    homeostasis step)."""
 
     iterations: int
-    energy_start: float
+    _energy_start: float | None = field(repr=False)  # None: computed by energy_start on demand
     energy: float
     max_overlap: float
     max_link_error: float
@@ -60,6 +65,18 @@ class RelaxInfo:
     energy_smoothed: float = float("nan")
     residual: float = float("nan")
     neighbour_lists: NeighbourLists | None = field(default=None, repr=False, compare=False)
+    _input: tuple | None = field(default=None, repr=False, compare=False)  # (tissue, params) for energy_start
+
+    @property
+    def energy_start(self) -> float:
+        """W of the relax input (exact, unsmoothed)."""
+        if self._energy_start is None:
+            from .energy import energy  # the lists are sorted, so a fresh build sums the same terms in the same order
+
+            tissue, params = self._input
+            self._energy_start = energy(tissue, params)
+            self._input = None
+        return self._energy_start
 
 
 @njit(cache=True)
@@ -106,12 +123,12 @@ def _directional(X, Y, th, Xt, Yt, tht, gX, gY, gth, L):
     for i in range(X.shape[0]):
         for c in range(2):
             d = Xt[i, c] - X[i, c]
-            d -= L * math.floor(d / L + 0.5)
+            d = image(d, L)
             s += gX[i, c] * d
     for k in range(Y.shape[0]):
         for c in range(2):
             d = Yt[k, c] - Y[k, c]
-            d -= L * math.floor(d / L + 0.5)
+            d = image(d, L)
             s += gY[k, c] * d
         s += gth[k] * (tht[k] - th[k])
     return s
@@ -165,11 +182,11 @@ def _step_vector(X, Y, th, Xt, Yt, tht, L, out):
     for i in range(n):
         for c in range(2):
             d = Xt[i, c] - X[i, c]
-            out[2 * i + c] = d - L * math.floor(d / L + 0.5)
+            out[2 * i + c] = image(d, L)
     for k in range(m):
         for c in range(2):
             d = Yt[k, c] - Y[k, c]
-            out[2 * n + 2 * k + c] = d - L * math.floor(d / L + 0.5)
+            out[2 * n + 2 * k + c] = image(d, L)
         out[2 * n + 2 * m + k] = tht[k] - th[k]
 
 
@@ -276,23 +293,24 @@ def relax(tissue: Tissue, params: Params, nl: NeighbourLists | None = None) -> t
     le_ok = accept * params.link_tol
     work = 0
     if ov > ov_ok or le > le_ok:
-        # the input's energy only (its gradient is not needed), then project the start within the
-        # targets, so that the projection of a short step is a short move (otherwise no step length
-        # can pass the Armijo test)
-        out, *_ = _eval(X, R, Y, th, Wk, pairs, L, params, nl, False, delta)
-        energy_start = float(out[0] + out[1] + out[2])
+        # project the start within the targets, so that the projection of a short step is a short
+        # move (otherwise no step length can pass the Armijo test); the input's energy is left to
+        # RelaxInfo.energy_start, on demand
+        start_input = (t.copy(), params)
+        energy_start = None
         w_, ov, le = _project(X, R, Y, th, pairs, ell, L, params, nl, starts, initial=True)
         work += w_
         out, gX, gY, gth = _eval(X, R, Y, th, Wk, pairs, L, params, nl, True, delta)
     else:
         out, gX, gY, gth = _eval(X, R, Y, th, Wk, pairs, L, params, nl, True, delta)
         energy_start = float(out[0] + out[1] + out[2])
+        start_input = None
     best = (X.copy(), Y.copy(), th.copy(), ov, le, float(out[4]))
     E_exact = float(out[0] + out[1] + out[2])  # the kernel's out[0:3] are the exact (unsmoothed) parts of W
     E_best = E_exact if (ov <= params.overlap_tol and le <= params.link_tol) else math.inf
     E = float(out[4])
     if not (math.isfinite(E) and _finite(X, Y, th)):
-        raise RelaxError(f"relax: energy or positions are non-finite at the start (W = {energy_start})")
+        raise RelaxError(f"relax: energy or positions are non-finite at the start (W_delta = {E})")
     scale = min(max(nl.solver_scale, params.solver_min_step_factor), params.solver_step_max_factor)
     mu = _warm_mu(nl, pairs)
     ctx = _Ctx(X=X, R=R, Y=Y, th=th, Wk=Wk, pairs=pairs, ell=ell, starts=starts, L=L, params=params, nl=nl,
@@ -320,11 +338,11 @@ def relax(tissue: Tissue, params: Params, nl: NeighbourLists | None = None) -> t
         raise RelaxError(
             f"relax: constraints still violated after {ctx.iterations} iterations: max relative overlap {ov:.3g} "
             f"(tol {params.overlap_tol:.3g}), max link error |Psi|/L_f {le:.3g} (tol {params.link_tol:.3g})")
-    info = RelaxInfo(iterations=ctx.iterations, energy_start=energy_start, energy=ctx.E_best, max_overlap=ov,
+    info = RelaxInfo(iterations=ctx.iterations, _energy_start=energy_start, energy=ctx.E_best, max_overlap=ov,
                      max_link_error=le, neighbour_rebuilds=nl.rebuilds - rebuilds0, converged=ctx.converged,
                      backtracks=ctx.backtracks, projection_work=ctx.work, cg_iterations=ctx.cg_total,
                      step_scale=ctx.scale, energy_smoothed=best[5], residual=float(ctx.rho_best),
-                     neighbour_lists=nl)
+                     neighbour_lists=nl, _input=start_input)
     return t, info
 
 
@@ -392,13 +410,13 @@ def _long_projections(Y, th, Ypre, thpre, Yt, tht, fc, half_Lf, L, factor, out):
             continue
         dx = Ypre[k, 0] - Y[k, 0]
         dy = Ypre[k, 1] - Y[k, 1]
-        dx -= L * math.floor(dx / L + 0.5)
-        dy -= L * math.floor(dy / L + 0.5)
+        dx = image(dx, L)
+        dy = image(dy, L)
         smax[q] = max(smax[q], math.sqrt(dx * dx + dy * dy) + half_Lf * abs(thpre[k] - th[k]))
         dx = Yt[k, 0] - Ypre[k, 0]
         dy = Yt[k, 1] - Ypre[k, 1]
-        dx -= L * math.floor(dx / L + 0.5)
-        dy -= L * math.floor(dy / L + 0.5)
+        dx = image(dx, L)
+        dy = image(dy, L)
         pmax[q] = max(pmax[q], math.sqrt(dx * dx + dy * dy) + half_Lf * abs(tht[k] - thpre[k]))
     for q in range(nq):
         out[q] = pmax[q] > factor * smax[q]
@@ -429,7 +447,9 @@ def _try(c: _Ctx, dX, dY, dth, tau, tau_th):
         raise RelaxError(f"relax: positions became non-finite at iteration {c.iterations} (step {tau:.3g})")
     if c.long_projection is not None:
         Ypre, thpre = Yt.copy(), tht.copy()
-    w_, ov_t, le_t = _project(Xt, c.R, Yt, tht, c.pairs, c.ell, c.L, p, c.nl, c.starts, per_cluster=c.per_cluster)
+    # with the merit, the projection also leaves Psi of the trial in c.psi_t
+    w_, ov_t, le_t = _project(Xt, c.R, Yt, tht, c.pairs, c.ell, c.L, p, c.nl, c.starts, per_cluster=c.per_cluster,
+                              psi=c.psi_t if c.merit_mu is not None else None)
     if c.long_projection is not None:
         _long_projections(c.Y, c.th, Ypre, thpre, Yt, tht, c.fc, 0.5 * p.L_f, c.L, LONG_PROJECTION,
                           c.long_projection)
@@ -444,8 +464,7 @@ def _try(c: _Ctx, dX, dY, dth, tau, tau_th):
     if c.merit_mu is not None:
         # the Lagrangian merit W_delta - mu.Psi (mu the multipliers of the current iterate): a link
         # error left within the target is worth mu.Psi of energy, which a projection back onto Psi = 0
-        # must not be charged for
-        _links_residual(Yt, tht, c.pairs, c.ell, c.L, c.psi_t)
+        # must not be charged for (c.psi_t: Psi of the trial, from the projection)
         dpsi = _merit_change(c.merit_mu, c.psi_t, c.psi_cur)
         Mt, Mc, sl = Et - dpsi, c.E, slope - dpsi
         ok = Mt < Mc and Mt <= Mc + p.solver_armijo * min(sl, 0.0)

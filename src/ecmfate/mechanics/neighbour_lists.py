@@ -12,6 +12,7 @@ from numba import njit
 from ..neighbours import cross_pairs_within, pairs_within
 from ..params import Params
 from ..state import Tissue, wrap_positions
+from .periodic import image
 
 
 def _reach_cf(params: Params, R_max_now: float) -> float:
@@ -31,8 +32,8 @@ def _max_displacement(P, Pref, L):
     for i in range(P.shape[0]):
         dx = P[i, 0] - Pref[i, 0]
         dy = P[i, 1] - Pref[i, 1]
-        dx -= L * np.floor(dx / L + 0.5)
-        dy -= L * np.floor(dy / L + 0.5)
+        dx = image(dx, L)
+        dy = image(dy, L)
         d2 = dx * dx + dy * dy
         if d2 > best:
             best = d2

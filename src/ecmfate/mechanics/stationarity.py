@@ -40,6 +40,7 @@ from ..state import Tissue, minimal_image
 from .constraints import DIRECT_MAX_LINKS, _link_clusters, _tangent_links, _tangent_links_prepared
 from .energy import _eval, _factors, energy_and_gradient_reference
 from .neighbour_lists import NeighbourLists, update_neighbour_lists
+from .periodic import image
 from .strength import cell_fiber_strength_reference
 
 
@@ -79,8 +80,8 @@ def _contact_nnls(X, R, cc, L, gX, gap_tol, sweeps, rX):
         j = cc[p, 1]
         dx = X[i, 0] - X[j, 0]
         dy = X[i, 1] - X[j, 1]
-        dx -= L * math.floor(dx / L + 0.5)
-        dy -= L * math.floor(dy / L + 0.5)
+        dx = image(dx, L)
+        dy = image(dy, L)
         s = R[i] + R[j]
         dist = math.sqrt(dx * dx + dy * dy)
         if s <= 0.0 or dist <= 0.0 or (dist - s) / s > gap_tol:
