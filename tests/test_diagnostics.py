@@ -104,6 +104,26 @@ def test_new_options_leave_todays_streams_unchanged():
         Params(density_smoothing_length=-1.0)
 
 
+def test_minimiser_options_leave_the_random_streams_unchanged():
+    """Model version 7: the streams' key holds the minimiser's numerical options at their version
+    3-6 values; default runs keep version 6's key, the method still enters it."""
+    p = Params()
+    assert p.stream_key() == p.physics_json()  # default runs: version 6's key
+    for over in (dict(solver_residual_rtol=0.003), dict(solver_projection_guard=False),
+                 dict(solver_max_iter=3000, solver_lbfgs_memory=16), dict(solver_residual_force_floor=0.0)):
+        q = Params(**over)
+        assert q.physics_json() != p.physics_json()  # a trajectory may change ...
+        assert q.stream_key() == p.stream_key()      # ... but not the random numbers
+    pg = Params(solver_method="projected_gradient")
+    assert pg.stream_key() != p.stream_key() and pg.stream_key() == pg.physics_json()  # version 2's key
+    assert Params(chi_l=0.2).stream_key() != p.stream_key()  # the model's parameters do enter it
+    # the draws themselves: the same initial network under another tolerance, another with chi_l
+    a = protocols.initial_network(p, 4)
+    b = protocols.initial_network(Params(solver_residual_rtol=0.003, solver_projection_guard=False), 4)
+    assert np.array_equal(a.Y, b.Y) and np.array_equal(a.theta, b.theta) and np.array_equal(a.pairs, b.pairs)
+    assert not np.array_equal(protocols.initial_network(Params(solver_method="projected_gradient"), 4).Y, a.Y)
+
+
 def test_seeded_start_and_time_series_columns(p):
     run = protocols.homeostasis(p.replace(homeostasis_start="seeded"), 3)
     start = run.snapshots[0]

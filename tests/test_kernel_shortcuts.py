@@ -93,8 +93,8 @@ def test_energy_start_on_demand_equals_the_input_energy_exactly():
 @pytest.mark.parametrize("kick", [0.0, 1e-3, 3e-2])
 def test_projection_passes_on_the_link_errors_of_its_result(per_cluster, kick):
     """_project(..., psi=...) moves the agents exactly as without psi and leaves in psi the link
-    errors Psi_c of the configuration it returns (with no kick the links stay below the trigger
-    and are not projected; with kicks they are)."""
+    errors Psi_c of the configuration it returns; its fourth value says whether a link projection
+    ran (with no kick the links stay below the trigger and are not projected; with kicks they are)."""
     p, t = _linked(2)
     t, _ = M.relax(t, p)
     rng = np.random.default_rng(3)
@@ -114,5 +114,9 @@ def test_projection_passes_on_the_link_errors_of_its_result(per_cluster, kick):
     want = np.empty_like(psi)
     _links_residual(Y1, th1, pairs, ell, t.box_length, want)
     assert np.array_equal(psi, want)
-    if kick:
-        assert not np.array_equal(th1, t.theta)  # the kicked links were projected
+    moved = r1[3]
+    assert moved == bool(kick)  # no kick: the links stay below the trigger and are not projected
+    if moved:
+        assert not np.array_equal(th1, t.theta)
+    else:  # "not moved" promises the fibres untouched (the minimiser then skips _long_projections)
+        assert np.array_equal(Y1, t.Y) and np.array_equal(th1, t.theta)

@@ -142,12 +142,12 @@ class Params:
                                             "force-free state (degraded networks of the dynamic tissue, W ~ 10-40 "
                                             "with |grad W| -> 1e-6) has a relative residual near 1 at round-off; "
                                             "paper-size relaxed states carry |grad W|_M of 200-400")
-    solver_projection_guard: bool = _d(False, "re-factor a link cluster whose dense tangent projection removes "
+    solver_projection_guard: bool = _d(True, "re-factor a link cluster whose dense tangent projection removes "
                                        "more than the vector's own M-norm from its fibres (impossible for an exact "
                                        "projection: a Cholesky pivot kept at round-off level), with pivot "
                                        "thresholds 1e-12 ... 1e-6",
-                                       "pure numerics: off in model version 6 (the v6 grid found a step stopped at "
-                                       "residual 257 by such a pivot; docs/performance.md), a candidate default")
+                                       "pure numerics: on since model version 7, off in version 6 (the v6 grid "
+                                       "found a step stopped at residual 257 by such a pivot; docs/performance.md)")
     solver_lbfgs_memory: int = _d(8, "number of (step, gradient change) pairs kept by the 'lbfgs' minimiser",
                                   "pure numerics: usual L-BFGS range 5-20")
     overlap_tol: float = _d(1e-3, "allowed relative cell overlap (R_i+R_j-|X_i-X_j|)/(R_i+R_j)",
@@ -409,6 +409,24 @@ class Params:
     ADDED_OPTIONS = ("homeostasis_start", "density_smoothing_length", "solver_link_accept_factor",
                      "solver_residual_force_floor", "solver_projection_guard")
 
+    def stream_key(self) -> str:
+        """The key of the random streams (:func:`ecmfate.rng.stream`): :meth:`physics_json` with the
+        minimiser's numerical options (every ``solver_*`` but ``solver_method``) held at
+        :data:`STREAM_KEY_SOLVER`, the values they had when the streams were fixed, and those added
+        since left out. They decide how closely each step reaches its constrained minimum, not the
+        model: a run with a tighter tolerance or another safeguard draws the same random numbers as
+        the default run, so that a difference between the two is the minimiser's and not another
+        sample's (model version 7; before it, a tolerance changed every draw). Default runs keep
+        their streams."""
+        d = json.loads(self.physics_json())
+        for k in list(d):
+            if k.startswith("solver_") and k != "solver_method":
+                if k in STREAM_KEY_SOLVER:
+                    d[k] = STREAM_KEY_SOLVER[k]
+                else:
+                    del d[k]
+        return json.dumps(d, sort_keys=True)
+
     @classmethod
     def names(cls) -> list[str]:
         return [f.name for f in fields(cls)]
@@ -448,6 +466,17 @@ class Params:
 
 
 _DEFAULTS = {f.name: f.default for f in fields(Params)}
+
+#: the minimiser options in the random streams' key of model versions 3-6, at their values there
+#: (:meth:`Params.stream_key` holds them at these, whatever a run sets)
+STREAM_KEY_SOLVER = {
+    "solver_armijo": 0.1, "solver_cg_max_iter": 1000, "solver_cg_rtol": 1e-05, "solver_energy_atol": 1e-06,
+    "solver_energy_rtol": 0.0001, "solver_gs_sweeps": 50, "solver_kink_smoothing": 0.02, "solver_lbfgs_memory": 8,
+    "solver_max_iter": 400, "solver_max_step": 0.05, "solver_min_step_factor": 2.0**-20,
+    "solver_projection_iter": 200, "solver_projection_tol_factor": 0.01, "solver_projection_trigger": 0.5,
+    "solver_residual_rtol": 0.01, "solver_step": 0.001, "solver_step_max_factor": 16.0,
+    "solver_theta_factor": 8.333333333333334,
+}
 
 
 def _coerce(f: dataclasses.Field, value: Any) -> Any:

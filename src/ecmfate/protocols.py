@@ -49,7 +49,7 @@ def initial_network(params: Params, seed: int) -> Tissue:
     """The paper's homeostasis start: ``n_fibers`` fibre elements with uniform centres and
     angles, each crossing pair linked with probability ``initial_link_fraction`` (0.4) at
     the intersection point; no cells, no signals."""
-    gen = rng_mod.stream(seed, "initial", params.physics_json())
+    gen = rng_mod.stream(seed, "initial", params.stream_key())
     L = params.box_length
     m = params.n_fibers
     Y = gen.uniform(-0.5 * L, 0.5 * L, size=(m, 2))
@@ -67,7 +67,7 @@ def seed_cells(tissue: Tissue, params: Params, seed: int) -> Tissue:
     """``homeostasis_start = "seeded"``: add ``n_cells_target`` cells of radius R_new at uniform
     positions (eta ~ U[0, 1]) to ``tissue`` in place, from their own random stream (so the
     initial network is the same as without them). Returns the tissue."""
-    gen = rng_mod.stream(seed, "seeded_cells", params.physics_json())
+    gen = rng_mod.stream(seed, "seeded_cells", params.stream_key())
     L = tissue.box_length
     n = params.n_cells_target
     X = wrap_positions(gen.uniform(-0.5 * L, 0.5 * L, size=(n, 2)), L)
@@ -227,7 +227,7 @@ def homeostasis(params: Params, seed: int, progress: bool = False) -> ProtocolRu
     initial = initial_network(params, seed)
     if params.homeostasis_start == "seeded":
         seed_cells(initial, params, seed)
-    gen = rng_mod.stream(seed, "homeostasis", params.physics_json())
+    gen = rng_mod.stream(seed, "homeostasis", params.stream_key())
     from .mechanics import relax
 
     start, info0 = relax(initial, params)
@@ -266,7 +266,7 @@ def reconstruct(pre_injury: Tissue, injured: Tissue, params: Params, seed: int,
     if injured.phase != "injured":
         raise ValueError(f"the last snapshot must be the injured tissue (phase 'injured'), got {injured.phase!r}; "
                          "run 'ecmfate injure' first")
-    gen = rng_mod.stream(seed, "reconstruction", params.physics_json())
+    gen = rng_mod.stream(seed, "reconstruction", params.stream_key())
     tissue = injured.copy()
     cap = params.n_cells_target if params.cell_population_cap == "always" else None
     tissue, snaps, rows = _run_phase(tissue, params, gen, params.t_reconstruction, "reconstruction", True, cap,

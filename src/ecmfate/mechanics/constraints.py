@@ -878,16 +878,17 @@ def _project(X, R, Y, theta, pairs, ell, L, params: Params, nl: NeighbourLists, 
     (with ``per_cluster``, on the clusters above that only). With ``psi`` ((n_links, 2)), also
     psi[c] = Psi_c of the returned configuration (the link errors that decide whether to project
     are those values when no link is projected: one pass over the links instead of two).
-    Returns (GS sweeps + Newton-CG iterations, max relative overlap, max |Psi| / L_f)."""
+    Returns (GS sweeps + Newton-CG iterations, max relative overlap, max |Psi| / L_f, whether a
+    link projection ran: if not, Y and theta are unchanged)."""
     w_th = params.solver_theta_factor
     f = params.solver_projection_tol_factor
     work = 0
     le = 0.0
+    moved = False  # did a link projection run (then Psi is computed anew for psi)
     if len(pairs):
         tol_l = f * params.link_tol * params.L_f
         # max |Psi_c|: the same numbers either way (_links_residual also stores each Psi_c)
         le = _link_errors_max(Y, theta, pairs, ell, L) if psi is None else _links_residual(Y, theta, pairs, ell, L, psi)
-        moved = False  # did a link projection run (then Psi is computed anew for psi)
         trigger = params.solver_projection_trigger * params.link_tol * params.L_f
         trig = trigger if per_cluster else 0.0
         if le > trigger:
@@ -919,13 +920,13 @@ def _project(X, R, Y, theta, pairs, ell, L, params: Params, nl: NeighbourLists, 
             _rebuild(nl, X, Y, R, L, params)
         s, ov = _project_cells_kernel(X, R, nl.cell_cell, L, tol_c, params.solver_projection_iter)
         work += s
-        if nl.is_valid(X, Y, R, L, params):
+        if s == 0 or nl.is_valid(X, Y, R, L, params):  # no sweep: X as just checked
             break
         # cells moved by more than the skin during the sweeps: rebuild and go on
     else:
         _rebuild(nl, X, Y, R, L, params)
         ov = _cell_overlaps(X, R, nl.cell_cell, L)
-    return work, ov, le / params.L_f
+    return work, ov, le / params.L_f, moved
 
 
 def project_constraints(tissue: Tissue, params: Params, nl: NeighbourLists | None = None) -> Tissue:

@@ -298,7 +298,7 @@ def relax(tissue: Tissue, params: Params, nl: NeighbourLists | None = None) -> t
         # RelaxInfo.energy_start, on demand
         start_input = (t.copy(), params)
         energy_start = None
-        w_, ov, le = _project(X, R, Y, th, pairs, ell, L, params, nl, starts, initial=True)
+        w_, ov, le, _ = _project(X, R, Y, th, pairs, ell, L, params, nl, starts, initial=True)
         work += w_
         out, gX, gY, gth = _eval(X, R, Y, th, Wk, pairs, L, params, nl, True, delta)
     else:
@@ -448,11 +448,14 @@ def _try(c: _Ctx, dX, dY, dth, tau, tau_th):
     if c.long_projection is not None:
         Ypre, thpre = Yt.copy(), tht.copy()
     # with the merit, the projection also leaves Psi of the trial in c.psi_t
-    w_, ov_t, le_t = _project(Xt, c.R, Yt, tht, c.pairs, c.ell, c.L, p, c.nl, c.starts, per_cluster=c.per_cluster,
-                              psi=c.psi_t if c.merit_mu is not None else None)
+    w_, ov_t, le_t, links_moved = _project(Xt, c.R, Yt, tht, c.pairs, c.ell, c.L, p, c.nl, c.starts,
+                                           per_cluster=c.per_cluster, psi=c.psi_t if c.merit_mu is not None else None)
     if c.long_projection is not None:
-        _long_projections(c.Y, c.th, Ypre, thpre, Yt, tht, c.fc, 0.5 * p.L_f, c.L, LONG_PROJECTION,
-                          c.long_projection)
+        if links_moved:
+            _long_projections(c.Y, c.th, Ypre, thpre, Yt, tht, c.fc, 0.5 * p.L_f, c.L, LONG_PROJECTION,
+                              c.long_projection)
+        else:  # no fibre moved in the projection, so none moved further than its step
+            c.long_projection[:] = False
     c.work += w_
     out_t, gXt, gYt, gtht = _eval(Xt, c.R, Yt, tht, c.Wk, c.pairs, c.L, p, c.nl, True, p.solver_kink_smoothing)
     Et = float(out_t[4])
