@@ -120,3 +120,36 @@ def test_projection_passes_on_the_link_errors_of_its_result(per_cluster, kick):
         assert not np.array_equal(th1, t.theta)
     else:  # "not moved" promises the fibres untouched (the minimiser then skips _long_projections)
         assert np.array_equal(Y1, t.Y) and np.array_equal(th1, t.theta)
+
+
+def test_link_kernels_from_shared_directions_equal_their_own_trigonometry():
+    """The link errors and the link geometry computed from cos / sin shared with the energy kernel
+    (mechanics.energy.directions) equal those computed from theta, bit for bit."""
+    from ecmfate.mechanics.constraints import (
+        NO_DIRS,
+        _links_geometry,
+        _links_geometry_dirs,
+        _links_prepare,
+        _links_residual_dirs,
+    )
+    from ecmfate.mechanics.energy import directions
+
+    p, t = _linked(4)
+    rng = np.random.default_rng(1)
+    th = t.theta + rng.normal(0, 0.3, t.n_fibers)  # off the links' manifold: errors of every size
+    Y = t.Y + rng.normal(0, 0.1, t.Y.shape)
+    order, starts = _link_clusters(t.pairs, t.n_fibers)
+    pairs, ell = t.pairs[order], t.ell[order]
+    ox, oy = directions(th)
+    assert np.array_equal(ox, np.cos(th)) and np.array_equal(oy, np.sin(th))
+    a, b = np.empty((len(pairs), 2)), np.empty((len(pairs), 2))
+    wa = _links_residual(Y, th, pairs, ell, t.box_length, a)
+    wb = _links_residual_dirs(Y, ox, oy, pairs, ell, t.box_length, b)
+    assert wa == wb and np.array_equal(a, b) and wa > 0.0
+    geo = [tuple(np.empty(s) for s in ((len(pairs), 2), (len(pairs), 2), (len(pairs), 3))) for _ in range(2)]
+    _links_geometry(th, pairs, ell, p.solver_theta_factor, *geo[0])
+    _links_geometry_dirs(ox, oy, pairs, ell, p.solver_theta_factor, *geo[1])
+    assert all(np.array_equal(x, y) for x, y in zip(*geo))
+    prep_own = _links_prepare(th, pairs, ell, p.solver_theta_factor, starts, 64, NO_DIRS, NO_DIRS)
+    prep_dirs = _links_prepare(th, pairs, ell, p.solver_theta_factor, starts, 64, ox, oy)
+    assert all(np.array_equal(x, y) for x, y in zip(prep_own, prep_dirs))

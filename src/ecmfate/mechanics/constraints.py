@@ -153,6 +153,30 @@ def _project_links_gs(Y, theta, links, ell, L, w_th, tol, max_sweeps, starts, tr
     return total, math.sqrt(worst_all)
 
 
+#: "no directions at hand" for the ox, oy arguments of :func:`_links_prepare`
+NO_DIRS = np.zeros(0)
+
+
+@njit(cache=True)
+def _links_residual_dirs(Y, ox, oy, links, ell, L, psi):
+    """:func:`_links_residual` from the fibres' directions ox, oy = cos theta, sin theta (the same
+    numbers as :func:`_link_error`'s; model version 7)."""
+    worst = 0.0
+    for c in range(links.shape[0]):
+        k = links[c, 0]
+        m = links[c, 1]
+        dx = image(Y[k, 0] - Y[m, 0], L)
+        dy = image(Y[k, 1] - Y[m, 1], L)
+        px = dx + ell[c, 0] * ox[k] - ell[c, 1] * ox[m]
+        py = dy + ell[c, 0] * oy[k] - ell[c, 1] * oy[m]
+        psi[c, 0] = px
+        psi[c, 1] = py
+        e = math.sqrt(px * px + py * py)
+        if e > worst:
+            worst = e
+    return worst
+
+
 @njit(cache=True)
 def _links_residual(Y, theta, links, ell, L, psi):
     """psi[c] = Psi_c (minimal image); returns max_c |Psi_c|."""
@@ -178,6 +202,27 @@ def _links_geometry(theta, links, ell, w_th, pk, pm, P):
         pk[c, 1] = math.cos(theta[k])
         pm[c, 0] = -math.sin(theta[m])
         pm[c, 1] = math.cos(theta[m])
+    _links_blocks(links, ell, w_th, pk, pm, P)
+
+
+@njit(cache=True)
+def _links_geometry_dirs(ox, oy, links, ell, w_th, pk, pm, P):
+    """:func:`_links_geometry` from the fibres' directions ox, oy = cos theta, sin theta (the same
+    numbers; model version 7)."""
+    for c in range(links.shape[0]):
+        k = links[c, 0]
+        m = links[c, 1]
+        pk[c, 0] = -oy[k]
+        pk[c, 1] = ox[k]
+        pm[c, 0] = -oy[m]
+        pm[c, 1] = ox[m]
+    _links_blocks(links, ell, w_th, pk, pm, P)
+
+
+@njit(cache=True)
+def _links_blocks(links, ell, w_th, pk, pm, P):
+    """The block-Jacobi P_c of :func:`_links_geometry` from the perpendiculars pk, pm."""
+    for c in range(links.shape[0]):
         a2 = w_th * ell[c, 0] * ell[c, 0]
         b2 = w_th * ell[c, 1] * ell[c, 1]
         A11 = 2.0 + a2 * pk[c, 0] * pk[c, 0] + b2 * pm[c, 0] * pm[c, 0]
@@ -518,17 +563,21 @@ def _project_links_newton(Y, theta, links, ell, L, w_th, tol, max_newton, max_cg
 
 
 @njit(cache=True)
-def _links_prepare(theta, links, ell, w_th, starts, max_direct):
+def _links_prepare(theta, links, ell, w_th, starts, max_direct, ox, oy):
     """What the tangent projections at one configuration theta share: the link geometry (pk, pm,
     the block-Jacobi P of :func:`_links_geometry`) and the Cholesky factors of J M J^T of every
     cluster of 2..max_direct links (:func:`_links_factor`; flat buffers F, K with offsets fo, ko;
     fo = -2 marks a single link, solved in closed form when max_direct >= 1, and -1 a cluster left to
-    PCG). Returns (pk, pm, P, F, fo, K, ko)."""
+    PCG). ox, oy: cos theta, sin theta, or empty arrays (then computed here). Returns (pk, pm, P, F,
+    fo, K, ko)."""
     nl = links.shape[0]
     pk = np.empty((nl, 2))
     pm = np.empty((nl, 2))
     P = np.empty((nl, 3))
-    _links_geometry(theta, links, ell, w_th, pk, pm, P)
+    if ox.shape[0] == theta.shape[0]:
+        _links_geometry_dirs(ox, oy, links, ell, w_th, pk, pm, P)
+    else:
+        _links_geometry(theta, links, ell, w_th, pk, pm, P)
     nq = starts.shape[0] - 1
     fo = np.full(nq, -1, np.int64)
     ko = np.full(nq, -1, np.int64)
@@ -654,7 +703,7 @@ def _tangent_links(theta, links, ell, w_th, gY, gth, mu, rtol, max_cg, starts, m
     and is returned updated. Links grouped by cluster. With max_direct > 0 the clusters of at most
     that many links are solved exactly (:func:`_links_prepare`); with 0, all by PCG. Returns the
     number of CG iterations. ``guard``: see :func:`_tangent_links_prepared`."""
-    pk, pm, P, F, fo, K, ko = _links_prepare(theta, links, ell, w_th, starts, max_direct)
+    pk, pm, P, F, fo, K, ko = _links_prepare(theta, links, ell, w_th, starts, max_direct, NO_DIRS, NO_DIRS)
     return _tangent_links_prepared(links, ell, w_th, gY, gth, mu, rtol, max_cg, starts, pk, pm, P, F, fo, K, ko,
                                    guard)
 
@@ -870,14 +919,15 @@ def _violations(X, R, Y, theta, pairs, ell, L, params: Params, nl: NeighbourList
 
 
 def _project(X, R, Y, theta, pairs, ell, L, params: Params, nl: NeighbourLists, starts, initial: bool = False,
-             per_cluster: bool = False, psi=None):
+             per_cluster: bool = False, psi=None, dirs=None):
     """Project (in place) onto the constraints, to solver_projection_tol_factor times the
     tolerances: links by Gauss-Seidel sweeps, then Newton-PCG if the sweeps stall (redundant
     link loops); cells by Gauss-Seidel sweeps, rebuilding the lists when cells moved too far.
     The link projection runs when max |Psi| exceeds solver_projection_trigger * link_tol * L_f
     (with ``per_cluster``, on the clusters above that only). With ``psi`` ((n_links, 2)), also
     psi[c] = Psi_c of the returned configuration (the link errors that decide whether to project
-    are those values when no link is projected: one pass over the links instead of two).
+    are those values when no link is projected: one pass over the links instead of two); ``dirs``
+    (cos theta, sin theta of the input) spare that pass its trigonometry.
     Returns (GS sweeps + Newton-CG iterations, max relative overlap, max |Psi| / L_f, whether a
     link projection ran: if not, Y and theta are unchanged)."""
     w_th = params.solver_theta_factor
@@ -888,7 +938,12 @@ def _project(X, R, Y, theta, pairs, ell, L, params: Params, nl: NeighbourLists, 
     if len(pairs):
         tol_l = f * params.link_tol * params.L_f
         # max |Psi_c|: the same numbers either way (_links_residual also stores each Psi_c)
-        le = _link_errors_max(Y, theta, pairs, ell, L) if psi is None else _links_residual(Y, theta, pairs, ell, L, psi)
+        if psi is None:
+            le = _link_errors_max(Y, theta, pairs, ell, L)
+        elif dirs is None:
+            le = _links_residual(Y, theta, pairs, ell, L, psi)
+        else:
+            le = _links_residual_dirs(Y, dirs[0], dirs[1], pairs, ell, L, psi)
         trigger = params.solver_projection_trigger * params.link_tol * params.L_f
         trig = trigger if per_cluster else 0.0
         if le > trigger:

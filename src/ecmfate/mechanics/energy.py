@@ -80,22 +80,35 @@ def _outside_support(rx, ry, ox, oy, a2, b2):
 
 
 @njit(cache=True)
-def _energy_grad_kernel(X, R, Y, theta, Wk, cf, ff, ff_on, links, L, L_f, d0, W_ff, c1,
+def _directions(theta, ox, oy):
+    """ox, oy = cos theta, sin theta (each fibre's omega): computed once per configuration and shared
+    by the energy kernel and the link kernels (the same numbers as their own cos / sin; model
+    version 7)."""
+    for k in range(theta.shape[0]):
+        ox[k] = math.cos(theta[k])
+        oy[k] = math.sin(theta[k])
+
+
+def directions(theta):
+    """(cos theta, sin theta) of :func:`_directions`."""
+    ox = np.empty(theta.shape[0])
+    oy = np.empty(theta.shape[0])
+    _directions(theta, ox, oy)
+    return ox, oy
+
+
+@njit(cache=True)
+def _energy_grad_kernel(X, R, Y, theta, ox, oy, Wk, cf, ff, ff_on, links, L, L_f, d0, W_ff, c1,
                         ff_factor, al_factor, delta, want_grad, gX, gY, gth, out):
     """Serial loops over the candidate pairs (fixed order: bit-identical for any thread count).
 
     out[0], out[1], out[2]: cell-fibre, fibre-fibre and alignment parts of W; out[3]: number of
     elementary terms inside their support; out[4]: the smoothed total W_delta (= W for delta = 0).
-    When want_grad, grad W_delta is accumulated into gX, gY, gth (zeroed by the caller)."""
+    When want_grad, grad W_delta is accumulated into gX, gY, gth (zeroed by the caller). ox, oy:
+    cos theta, sin theta (:func:`_directions`)."""
     half = 0.5 * L_f
     invL = 1.0 / L
-    m = Y.shape[0]
     n = X.shape[0]
-    ox = np.empty(m)
-    oy = np.empty(m)
-    for k in range(m):
-        ox[k] = math.cos(theta[k])
-        oy[k] = math.sin(theta[k])
     gc = np.empty(n)
     a2c = np.empty(n)  # the squared semi-axes of each cell's (smoothed) support ellipse
     b2c = np.empty(n)
@@ -212,15 +225,18 @@ def _strengths(tissue: Tissue, params: Params) -> np.ndarray:
     return Wk
 
 
-def _eval(X, R, Y, theta, Wk, pairs, L, params: Params, nl: NeighbourLists, want_grad: bool, delta: float = 0.0):
-    """Kernel call. Returns (out, gX, gY, gth) with out as in :func:`_energy_grad_kernel`."""
+def _eval(X, R, Y, theta, Wk, pairs, L, params: Params, nl: NeighbourLists, want_grad: bool, delta: float = 0.0,
+          dirs=None):
+    """Kernel call. Returns (out, gX, gY, gth) with out as in :func:`_energy_grad_kernel`. ``dirs``:
+    (cos theta, sin theta) if already at hand (:func:`directions`)."""
     ff_factor, al_factor = _factors(params)
     ff_on = nl.fibre_fibre_active(pairs, params.repel_linked)
     gX = np.zeros_like(X)
     gY = np.zeros_like(Y)
     gth = np.zeros_like(theta)
     out = np.zeros(5)
-    _energy_grad_kernel(X, R, Y, theta, Wk, nl.cell_fibre, nl.fibre_fibre, ff_on, pairs, L,
+    ox, oy = directions(theta) if dirs is None else dirs
+    _energy_grad_kernel(X, R, Y, theta, ox, oy, Wk, nl.cell_fibre, nl.fibre_fibre, ff_on, pairs, L,
                         params.L_f, params.d0, params.W_ff, params.c1, ff_factor, al_factor, float(delta),
                         want_grad, gX, gY, gth, out)
     return out, gX, gY, gth

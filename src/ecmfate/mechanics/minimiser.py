@@ -12,6 +12,7 @@ from ..params import Params
 from ..state import Tissue
 from .constraints import (
     DIRECT_MAX_LINKS,
+    NO_DIRS,
     _cluster_link_errors,
     _link_clusters,
     _links_prepare,
@@ -22,7 +23,7 @@ from .constraints import (
     _violations,
     constraint_violations,
 )
-from .energy import _eval
+from .energy import _eval, directions
 from .neighbour_lists import NeighbourLists, _rebuild, update_neighbour_lists
 from .periodic import image
 from .stationarity import _residual
@@ -300,9 +301,11 @@ def relax(tissue: Tissue, params: Params, nl: NeighbourLists | None = None) -> t
         energy_start = None
         w_, ov, le, _ = _project(X, R, Y, th, pairs, ell, L, params, nl, starts, initial=True)
         work += w_
-        out, gX, gY, gth = _eval(X, R, Y, th, Wk, pairs, L, params, nl, True, delta)
+        dirs = directions(th)
+        out, gX, gY, gth = _eval(X, R, Y, th, Wk, pairs, L, params, nl, True, delta, dirs)
     else:
-        out, gX, gY, gth = _eval(X, R, Y, th, Wk, pairs, L, params, nl, True, delta)
+        dirs = directions(th)
+        out, gX, gY, gth = _eval(X, R, Y, th, Wk, pairs, L, params, nl, True, delta, dirs)
         energy_start = float(out[0] + out[1] + out[2])
         start_input = None
     best = (X.copy(), Y.copy(), th.copy(), ov, le, float(out[4]))
@@ -315,7 +318,7 @@ def relax(tissue: Tissue, params: Params, nl: NeighbourLists | None = None) -> t
     mu = _warm_mu(nl, pairs)
     ctx = _Ctx(X=X, R=R, Y=Y, th=th, Wk=Wk, pairs=pairs, ell=ell, starts=starts, L=L, params=params, nl=nl,
                mu=mu, ov_ok=ov_ok, le_ok=le_ok, E=E, gX=gX, gY=gY, gth=gth, best=best, E_best=E_best,
-               E_exact=E_exact, scale=scale, work=work)
+               E_exact=E_exact, scale=scale, work=work, dirs=dirs)
     if params.solver_method == "projected_gradient":
         _loop_projected_gradient(ctx)
     elif params.solver_method == "lbfgs":
@@ -389,6 +392,7 @@ class _Ctx:
     psi_t: np.ndarray | None = None
     psi_cur_valid: bool = False  # psi_cur already holds Psi of the current iterate (the accepted trial's)
     track_best: bool = True      # _accept keeps a copy of the lowest-W iterate (lbfgs returns its last)
+    dirs: tuple | None = None  # (cos theta, sin theta) of the current iterate, when at hand
     long_projection: np.ndarray | None = None  # per cluster: did the last trial's projection move it
     fc: np.ndarray | None = None                # further than its step? (fc: the fibres' clusters)
 
@@ -448,8 +452,12 @@ def _try(c: _Ctx, dX, dY, dth, tau, tau_th):
     if c.long_projection is not None:
         Ypre, thpre = Yt.copy(), tht.copy()
     # with the merit, the projection also leaves Psi of the trial in c.psi_t
+    dirs = directions(tht)  # cos, sin of the trial's angles, shared by the kernels below
     w_, ov_t, le_t, links_moved = _project(Xt, c.R, Yt, tht, c.pairs, c.ell, c.L, p, c.nl, c.starts,
-                                           per_cluster=c.per_cluster, psi=c.psi_t if c.merit_mu is not None else None)
+                                           per_cluster=c.per_cluster, psi=c.psi_t if c.merit_mu is not None else None,
+                                           dirs=dirs)
+    if links_moved:
+        dirs = directions(tht)
     if c.long_projection is not None:
         if links_moved:
             _long_projections(c.Y, c.th, Ypre, thpre, Yt, tht, c.fc, 0.5 * p.L_f, c.L, LONG_PROJECTION,
@@ -457,7 +465,7 @@ def _try(c: _Ctx, dX, dY, dth, tau, tau_th):
         else:  # no fibre moved in the projection, so none moved further than its step
             c.long_projection[:] = False
     c.work += w_
-    out_t, gXt, gYt, gtht = _eval(Xt, c.R, Yt, tht, c.Wk, c.pairs, c.L, p, c.nl, True, p.solver_kink_smoothing)
+    out_t, gXt, gYt, gtht = _eval(Xt, c.R, Yt, tht, c.Wk, c.pairs, c.L, p, c.nl, True, p.solver_kink_smoothing, dirs)
     Et = float(out_t[4])
     if not math.isfinite(Et):
         raise RelaxError(f"relax: energy or positions became non-finite at iteration {c.iterations} "
@@ -478,15 +486,16 @@ def _try(c: _Ctx, dX, dY, dth, tau, tau_th):
     else:
         ok = Et < c.E and Et <= c.E + p.solver_armijo * min(slope, 0.0)
     ok = ok and ov_t <= c.ov_ok and le_t <= c.le_ok
-    return ok, (Xt, Yt, tht, out_t, gXt, gYt, gtht, ov_t, le_t, Et, slope)
+    return ok, (Xt, Yt, tht, out_t, gXt, gYt, gtht, ov_t, le_t, Et, dirs, slope)
 
 
 def _accept(c: _Ctx, trial) -> float:
     """Move to the accepted trial; keep the best exact-W iterate. Returns the energy decrease."""
-    Xt, Yt, tht, out_t, gXt, gYt, gtht, ov_t, le_t, Et, _ = trial
+    Xt, Yt, tht, out_t, gXt, gYt, gtht, ov_t, le_t, Et, dirs, _ = trial
     decrease = c.E - Et
     c.rho_cur = None
     c.X, c.Y, c.th = Xt, Yt, tht
+    c.dirs = dirs
     c.gX, c.gY, c.gth = gXt, gYt, gtht
     c.E = Et
     Ex = float(out_t[0] + out_t[1] + out_t[2])
@@ -518,7 +527,9 @@ def _tangent_gradient(c: _Ctx):
 def _stationary(c: _Ctx):
     """Relative KKT residual at the current iterate (:mod:`.stationarity`); the reduced gradient."""
     if c.max_direct and len(c.pairs):  # shared with the direction's tangent projection (same theta)
-        c.prepared = _links_prepare(c.th, c.pairs, c.ell, c.params.solver_theta_factor, c.starts, c.max_direct)
+        ox, oy = c.dirs if c.dirs is not None else (NO_DIRS, NO_DIRS)
+        c.prepared = _links_prepare(c.th, c.pairs, c.ell, c.params.solver_theta_factor, c.starts, c.max_direct,
+                                    ox, oy)
     rho, rX, gTY, gTth = _residual(c.X, c.R, c.Y, c.th, c.gX, c.gY, c.gth, c.pairs, c.ell, c.starts, c.L,
                                    c.params, c.nl, c.mu, prepared=c.prepared)
     if c.best_is_current:
