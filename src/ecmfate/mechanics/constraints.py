@@ -78,12 +78,19 @@ def _link_error(Y, theta, links, ell, L, c):
     """Psi_c = Y_k + ell_km omega_k - Y_m - ell_mk omega_m of link c (minimal image), as (x, y)."""
     k = links[c, 0]
     m = links[c, 1]
-    dx = Y[k, 0] - Y[m, 0]
-    dy = Y[k, 1] - Y[m, 1]
-    dx = image(dx, L)
-    dy = image(dy, L)
-    px = dx + ell[c, 0] * math.cos(theta[k]) - ell[c, 1] * math.cos(theta[m])
-    py = dy + ell[c, 0] * math.sin(theta[k]) - ell[c, 1] * math.sin(theta[m])
+    return _link_error_at(Y, links, ell, L, c, math.cos(theta[k]), math.sin(theta[k]), math.cos(theta[m]),
+                          math.sin(theta[m]))
+
+
+@njit(cache=True)
+def _link_error_at(Y, links, ell, L, c, ckx, cky, cmx, cmy):
+    """:func:`_link_error` with omega_k = (ckx, cky) and omega_m = (cmx, cmy) given."""
+    k = links[c, 0]
+    m = links[c, 1]
+    dx = image(Y[k, 0] - Y[m, 0], L)
+    dy = image(Y[k, 1] - Y[m, 1], L)
+    px = dx + ell[c, 0] * ckx - ell[c, 1] * cmx
+    py = dy + ell[c, 0] * cky - ell[c, 1] * cmy
     return px, py
 
 
@@ -165,10 +172,7 @@ def _links_residual_dirs(Y, ox, oy, links, ell, L, psi):
     for c in range(links.shape[0]):
         k = links[c, 0]
         m = links[c, 1]
-        dx = image(Y[k, 0] - Y[m, 0], L)
-        dy = image(Y[k, 1] - Y[m, 1], L)
-        px = dx + ell[c, 0] * ox[k] - ell[c, 1] * ox[m]
-        py = dy + ell[c, 0] * oy[k] - ell[c, 1] * oy[m]
+        px, py = _link_error_at(Y, links, ell, L, c, ox[k], oy[k], ox[m], oy[m])
         psi[c, 0] = px
         psi[c, 1] = py
         e = math.sqrt(px * px + py * py)
