@@ -247,9 +247,11 @@ def test_check_config_accepts_shipped_configs_and_locates_keys(tmp_path):
 # ========================================================== 4. numerical health
 NUMERICAL = [
     # (name, command, extra arguments, text the message must contain, exit code)
-    # cells at R_max after one step (t_g = dt), one minimiser iteration, no projection sweep
+    # cells at R_max after one step (t_g = dt), one minimiser iteration, no projection sweep; R_max
+    # large enough that the intact half's cells then overlap whatever the draws (since model version 7
+    # the two solver options no longer change the random streams, and births alone did not suffice)
     ("solver_starved_overlap", "reconstruct",
-     ["--set", "solver_max_iter=1", "--set", "solver_projection_iter=0", "--set", "t_g=0.05"],
+     ["--set", "solver_max_iter=1", "--set", "solver_projection_iter=0", "--set", "t_g=0.05", "--set", "R_max=1.05"],
      r"reconstruction failed at t = \d+\.\d{4} t_ref \(step \d+\): relax: constraints still violated .*"
      r"max relative overlap", 3),
     ("link_tol_0", "reconstruct", ["--set", "link_tol=0"],
