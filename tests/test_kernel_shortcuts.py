@@ -1,6 +1,7 @@
-"""Shortcuts in the mechanics kernels that must leave every number unchanged, bit for bit (model
-version 6, 2026-12-17): the minimal image skipped for short differences, the support-ellipse
-prefilter of the energy kernel, the energy of the input computed on demand, and the link errors
+"""Shortcuts in the mechanics kernels that must leave every number unchanged, bit for bit
+(2026-12-17, no new model version): the minimal image skipped for short differences, the
+support-ellipse prefilter of the energy kernel, the energy of the input computed on demand, the
+directions shared by the kernels, and the link errors
 that the projection passes on to the merit."""
 
 import math

@@ -167,7 +167,7 @@ NO_DIRS = np.zeros(0)
 @njit(cache=True)
 def _links_residual_dirs(Y, ox, oy, links, ell, L, psi):
     """:func:`_links_residual` from the fibres' directions ox, oy = cos theta, sin theta (the same
-    numbers as :func:`_link_error`'s; model version 7)."""
+    numbers as :func:`_link_error`'s; 2026-12-17)."""
     worst = 0.0
     for c in range(links.shape[0]):
         k = links[c, 0]
@@ -212,7 +212,7 @@ def _links_geometry(theta, links, ell, w_th, pk, pm, P):
 @njit(cache=True)
 def _links_geometry_dirs(ox, oy, links, ell, w_th, pk, pm, P):
     """:func:`_links_geometry` from the fibres' directions ox, oy = cos theta, sin theta (the same
-    numbers; model version 7)."""
+    numbers; 2026-12-17)."""
     for c in range(links.shape[0]):
         k = links[c, 0]
         m = links[c, 1]

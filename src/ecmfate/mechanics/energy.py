@@ -73,7 +73,7 @@ def _outside_support(rx, ry, ox, oy, a2, b2):
     u = r.omega, v = r.omega_perp. Such a term is 0 (it lies beyond the smoothed support), so the
     kernel skips it without the two square roots of :func:`_term`; the margin keeps every term
     that :func:`_term` itself could count, so the energy and gradient are the same bit for bit
-    (model version 6, 2026-12-17)."""
+    (2026-12-17; the same numbers, hence no new model version)."""
     u = rx * ox + ry * oy
     v = ry * ox - rx * oy
     return u * u * b2 + v * v * a2 > a2 * b2 * (1.0 + ELLIPSE_MARGIN)
@@ -82,8 +82,8 @@ def _outside_support(rx, ry, ox, oy, a2, b2):
 @njit(cache=True)
 def _directions(theta, ox, oy):
     """ox, oy = cos theta, sin theta (each fibre's omega): computed once per configuration and shared
-    by the energy kernel and the link kernels (the same numbers as their own cos / sin; model
-    version 7)."""
+    by the energy kernel and the link kernels (the same numbers as their own cos / sin;
+    2026-12-17)."""
     for k in range(theta.shape[0]):
         ox[k] = math.cos(theta[k])
         oy[k] = math.sin(theta[k])

@@ -49,7 +49,7 @@ class RelaxInfo:
     returned state (:mod:`.stationarity`; the time series' ``relax_residual``). ``energy_start``
     is W of the input; where the input had to be projected onto the constraints first (every
     growth step) the minimiser never evaluates it, and it is computed on first access (one energy
-    evaluation, the same value bit for bit; model version 6, 2026-12-17: it cost 3 % of a
+    evaluation, the same value bit for bit; 2026-12-17: it cost 3 % of a
     homeostasis step)."""
 
     iterations: int

@@ -5,7 +5,8 @@
 Where |d| < L/4 the rounding is exactly 0 (d / L + 1/2 lies in (1/4, 3/4), whose floor is 0) and
 d - L * 0 = d, so the kernels skip the division and the floor there: the result is the same bit for
 bit (every difference vector of a neighbour-list pair is far shorter than L/4), the cost of a
-kernel over a few thousand pairs about 10-20 % lower (model version 6, 2026-12-17)."""
+kernel over a few thousand pairs about 10-20 % lower (2026-12-17; the same numbers, hence no new model
+version)."""
 
 from __future__ import annotations
 
