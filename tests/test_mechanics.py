@@ -1165,12 +1165,11 @@ def test_projection_guard_refactors_a_cluster_whose_pivot_is_round_off(params):
     three exactly redundant links and a nearly singular direction (eigenvalues of J M J^T down to
     1e-13 of the largest); its Cholesky factor keeps a pivot at round-off level, and the "projected"
     gradient has M-norm 75 000 against the gradient's 332, which no exact projection can produce.
-    With solver_projection_guard (the default since model version 7) the cluster is factored again
-    with a larger pivot threshold."""
+    With solver_projection_guard the cluster is factored again with a larger pivot threshold."""
     t = _captured_relax_input("round_off_pivot_state")
-    q = Params()
-    assert q.solver_projection_guard
-    p = q.replace(solver_projection_guard=False)  # model version 6
+    p = Params()
+    assert not p.solver_projection_guard  # off by default (the v7 grid run with it met slow windows)
+    q = p.replace(solver_projection_guard=True)
     assert M.stationarity_residual(t, p) > 100.0  # the garbage projection
     rho = M.stationarity_residual(t, q)
     assert rho < 0.1

@@ -28,10 +28,9 @@ except PackageNotFoundError:  # running from a source tree without installation
 #: 2-4's draws again; projected_gradient reproduces version 2's trajectories bit for bit); the
 #: residual's norms and the merit's link term are summed by numba kernels in index order (other
 #: round-off; the recorded relax_residual of projected_gradient differs by at most 2.2e-16).
-#: 7: solver_projection_guard on by default (a link cluster whose dense tangent projection is
-#: impossible, a Cholesky pivot kept at round-off, is factored again); the random streams' key holds
-#: the minimiser's numerical options at their version 3-6 values (Params.stream_key), so default runs
-#: draw version 6's numbers, and a run with another tolerance or without the guard draws them too.
+#: 7: the random streams' key holds the minimiser's numerical options at their version 3-6 values
+#: (Params.stream_key): default runs are version 6's bit for bit, and a run with another tolerance or
+#: with solver_projection_guard draws the same numbers (before, such a run drew other ones).
 MODEL_VERSION = "7"
 
 from .params import ParameterError, Params  # noqa: E402

@@ -142,12 +142,13 @@ class Params:
                                             "force-free state (degraded networks of the dynamic tissue, W ~ 10-40 "
                                             "with |grad W| -> 1e-6) has a relative residual near 1 at round-off; "
                                             "paper-size relaxed states carry |grad W|_M of 200-400")
-    solver_projection_guard: bool = _d(True, "re-factor a link cluster whose dense tangent projection removes "
+    solver_projection_guard: bool = _d(False, "re-factor a link cluster whose dense tangent projection removes "
                                        "more than the vector's own M-norm from its fibres (impossible for an exact "
                                        "projection: a Cholesky pivot kept at round-off level), with pivot "
                                        "thresholds 1e-12 ... 1e-6",
-                                       "pure numerics: on since model version 7, off in version 6 (the v6 grid "
-                                       "found a step stopped at residual 257 by such a pivot; docs/performance.md)")
+                                       "pure numerics: off (the v6 grid found a step stopped at residual 257 by such "
+                                       "a pivot; with it on, the v7 grid run met two slow windows; "
+                                       "docs/performance.md)")
     solver_lbfgs_memory: int = _d(8, "number of (step, gradient change) pairs kept by the 'lbfgs' minimiser",
                                   "pure numerics: usual L-BFGS range 5-20")
     overlap_tol: float = _d(1e-3, "allowed relative cell overlap (R_i+R_j-|X_i-X_j|)/(R_i+R_j)",
