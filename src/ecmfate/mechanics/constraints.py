@@ -173,12 +173,18 @@ def _links_residual_dirs(Y, ox, oy, links, ell, L, psi):
         k = links[c, 0]
         m = links[c, 1]
         px, py = _link_error_at(Y, links, ell, L, c, ox[k], oy[k], ox[m], oy[m])
-        psi[c, 0] = px
-        psi[c, 1] = py
-        e = math.sqrt(px * px + py * py)
+        e = _store_link_error(psi, c, px, py)
         if e > worst:
             worst = e
     return worst
+
+
+@njit(cache=True)
+def _store_link_error(psi, c, px, py):
+    """psi[c] = (px, py); returns |Psi_c|."""
+    psi[c, 0] = px
+    psi[c, 1] = py
+    return math.sqrt(px * px + py * py)
 
 
 @njit(cache=True)
@@ -187,9 +193,7 @@ def _links_residual(Y, theta, links, ell, L, psi):
     worst = 0.0
     for c in range(links.shape[0]):
         px, py = _link_error(Y, theta, links, ell, L, c)
-        psi[c, 0] = px
-        psi[c, 1] = py
-        e = math.sqrt(px * px + py * py)
+        e = _store_link_error(psi, c, px, py)
         if e > worst:
             worst = e
     return worst
