@@ -109,7 +109,7 @@ def test_minimiser_options_leave_the_random_streams_unchanged():
     3-6 values; default runs keep version 6's key, the method still enters it."""
     p = Params()
     assert p.stream_key() == p.physics_json()  # default runs: version 6's key
-    for over in (dict(solver_residual_rtol=0.003), dict(solver_projection_guard=True),
+    for over in (dict(solver_residual_rtol=0.003), dict(solver_projection_guard=False), dict(solver_newton_settle=0.0),
                  dict(solver_max_iter=3000, solver_lbfgs_memory=16), dict(solver_residual_force_floor=0.0)):
         q = Params(**over)
         assert q.physics_json() != p.physics_json()  # a trajectory may change ...
@@ -119,7 +119,7 @@ def test_minimiser_options_leave_the_random_streams_unchanged():
     assert Params(chi_l=0.2).stream_key() != p.stream_key()  # the model's parameters do enter it
     # the draws themselves: the same initial network under another tolerance, another with chi_l
     a = protocols.initial_network(p, 4)
-    b = protocols.initial_network(Params(solver_residual_rtol=0.003, solver_projection_guard=True), 4)
+    b = protocols.initial_network(Params(solver_residual_rtol=0.003, solver_projection_guard=False), 4)
     assert np.array_equal(a.Y, b.Y) and np.array_equal(a.theta, b.theta) and np.array_equal(a.pairs, b.pairs)
     assert not np.array_equal(protocols.initial_network(Params(solver_method="projected_gradient"), 4).Y, a.Y)
 

@@ -1168,8 +1168,9 @@ def test_projection_guard_refactors_a_cluster_whose_pivot_is_round_off(params):
     With solver_projection_guard the cluster is factored again with a larger pivot threshold."""
     t = _captured_relax_input("round_off_pivot_state")
     p = Params()
-    assert not p.solver_projection_guard  # off by default (the v7 grid run with it met slow windows)
-    q = p.replace(solver_projection_guard=True)
+    assert p.solver_projection_guard  # on by default since model version 8
+    q = p
+    p = p.replace(solver_projection_guard=False)
     assert M.stationarity_residual(t, p) > 100.0  # the garbage projection
     rho = M.stationarity_residual(t, q)
     assert rho < 0.1
@@ -1190,3 +1191,41 @@ def test_projection_guard_refactors_a_cluster_whose_pivot_is_round_off(params):
         res.append(a)
     for x, y in zip(*res):
         assert np.array_equal(x, y)
+
+
+def test_newton_settle_exit_on_a_flattened_loop():
+    """A link cluster captured from a reconstruction step (20 fibres, 26 links: five nearly flat
+    loops of four fibres, sigma_min(J) ~ 4e-6), as Gauss-Seidel left it after a small tangent
+    step: its least-squares floor (max |Psi| ~ 4e-5) lies above the projection target (1.2e-5),
+    so Newton without the settle exit creeps along the floor for all 200 iterations and moves
+    fibres by almost a fibre length (in the run, raising W by 25 at every trial: 400 iterations
+    per step). With solver_newton_settle's exit (max |Psi| <= half the trigger and an iteration
+    lowering sum |Psi|^2 by less than half) it stops within a few iterations, moves the fibres by
+    a few hundredths, and leaves the cluster below the trigger; the dense twin agrees."""
+    from pathlib import Path
+
+    from ecmfate.mechanics.constraints import NEWTON_STALL_RTOL, _link_clusters
+
+    d = np.load(Path(__file__).parent / "data" / "flattened_loop_newton_input.npz")
+    Y0, th0, L, w, tol = d["Y"], d["theta"], float(d["L"]), float(d["w_th"]), float(d["tol"])
+    settle = 0.5 * float(d["trigger"])
+    order, starts = _link_clusters(d["pairs"], len(th0))
+    pairs, ell = d["pairs"][order], d["ell"][order]
+
+    def move(Y, th):
+        return float(np.max(np.hypot(*(Y - Y0).T) + 0.5 * float(d["L_f"]) * np.abs(th - th0)))
+
+    Y, th = Y0.copy(), th0.copy()
+    nn, _, worst = M._project_links_newton(Y, th, pairs, ell, L, w, tol, 200, 1000, starts, NEWTON_STALL_RTOL)
+    assert nn == 200 and worst > tol and move(Y, th) > 0.5  # the creep
+    Y, th = Y0.copy(), th0.copy()
+    nn, _, worst = M._project_links_newton(Y, th, pairs, ell, L, w, tol, 200, 1000, starts, NEWTON_STALL_RTOL,
+                                           settle)
+    assert nn <= 10 and worst <= settle and move(Y, th) < 0.1
+    rY, rth, rn, rworst = M.project_links_newton_reference(Y0, th0, pairs, ell, L, w, tol, 200, NEWTON_STALL_RTOL,
+                                                           settle)
+    assert rn == nn and rworst <= settle
+    # the kernel solves each Newton system by PCG to tol / 10, the twin densely: on this nearly
+    # singular system their steps differ by ~1e-6 (of moves ~0.05)
+    np.testing.assert_allclose(Y, rY, atol=1e-5)
+    np.testing.assert_allclose(th, rth, atol=1e-5)

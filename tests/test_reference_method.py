@@ -10,7 +10,7 @@ last commit of model version 2 (6a8e6c0 writes the same file):
     PYTHONPATH=/tmp/v2/src:tests python -c "import test_reference_method as t; t.write_reference()"
 
 Options added since (model versions 3-6) leave the random streams and this method unchanged at
-their defaults (``solver_projection_guard``, on by default since version 7, is set off: version 2
+their defaults (``solver_projection_guard``, on by default since version 8, is set off: version 2
 had none); with version 5's random-stream key (its two options not yet in
 ``Params.ADDED_OPTIONS``) 86 of the 98 arrays differ. The recorded ``relax_residual`` may differ in
 the last bit: since model version 6 its norms are summed by index-order loops, not np.sum."""
@@ -33,7 +33,7 @@ def reference_params() -> Params:
 def reference_protocol() -> dict[str, np.ndarray]:
     p = reference_params()
     if "solver_projection_guard" in Params.names():  # not at c4328c0
-        # version 2 had no guard; on since model version 7, it would act wherever a cluster's factor
+        # version 2 had no guard; on since model version 8, it would act wherever a cluster's factor
         # keeps a round-off pivot (this protocol has none; longer projected-gradient runs do)
         p = p.replace(solver_projection_guard=False)
     h = protocols.homeostasis(p, 3)

@@ -31,7 +31,11 @@ except PackageNotFoundError:  # running from a source tree without installation
 #: 7: the random streams' key holds the minimiser's numerical options at their version 3-6 values
 #: (Params.stream_key): default runs are version 6's bit for bit, and a run with another tolerance or
 #: with solver_projection_guard draws the same numbers (before, such a run drew other ones).
-MODEL_VERSION = "7"
+#: 8: the per-cluster Newton projection of lbfgs stops once the clusters are below half the trigger
+#: and converge slower than halving sum |Psi|^2 (solver_newton_settle: it crept along the floor of
+#: nearly inconsistent flattened loops, moving fibres by up to a fibre length, the cause of the v7
+#: grid's slow windows), and solver_projection_guard is on: other trajectories, the same draws.
+MODEL_VERSION = "8"
 
 from .params import ParameterError, Params  # noqa: E402
 from .state import Tissue  # noqa: E402

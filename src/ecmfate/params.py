@@ -142,13 +142,23 @@ class Params:
                                             "force-free state (degraded networks of the dynamic tissue, W ~ 10-40 "
                                             "with |grad W| -> 1e-6) has a relative residual near 1 at round-off; "
                                             "paper-size relaxed states carry |grad W|_M of 200-400")
-    solver_projection_guard: bool = _d(False, "re-factor a link cluster whose dense tangent projection removes "
+    solver_projection_guard: bool = _d(True, "re-factor a link cluster whose dense tangent projection removes "
                                        "more than the vector's own M-norm from its fibres (impossible for an exact "
                                        "projection: a Cholesky pivot kept at round-off level), with pivot "
                                        "thresholds 1e-12 ... 1e-6",
-                                       "pure numerics: off (the v6 grid found a step stopped at residual 257 by such "
-                                       "a pivot; with it on, the v7 grid run met two slow windows; "
-                                       "docs/performance.md)")
+                                       "pure numerics: on since model version 8 (the v6 grid found a step stopped at "
+                                       "residual 257 by such a pivot; the two slow windows of the v7 grid run with it "
+                                       "on were the Newton creep that solver_newton_settle ends, and met with it off "
+                                       "as well; docs/performance.md)")
+    solver_newton_settle: float = _d(0.5, "the Newton projection of the link clusters above the trigger (per-cluster "
+                                     "projection of 'lbfgs') stops once max |Psi| <= this fraction of the trigger and "
+                                     "an iteration lowers sum |Psi|^2 by less than half (0: only at the target "
+                                     "solver_projection_tol_factor * link_tol * L_f, model versions 4-7)",
+                                     "pure numerics (model version 8): on a nearly inconsistent link loop Newton "
+                                     "creeps along a least-squares floor above the target for all its iterations, "
+                                     "moving fibres by up to a fibre length; the trial is rejected, and every step "
+                                     "of the v7 grid's two slow windows took 400 iterations (docs/performance.md). "
+                                     "Half the trigger keeps the hysteresis below it")
     solver_lbfgs_memory: int = _d(8, "number of (step, gradient change) pairs kept by the 'lbfgs' minimiser",
                                   "pure numerics: usual L-BFGS range 5-20")
     overlap_tol: float = _d(1e-3, "allowed relative cell overlap (R_i+R_j-|X_i-X_j|)/(R_i+R_j)",
@@ -408,7 +418,7 @@ class Params:
     #: options added after the random streams were fixed: they enter :meth:`physics_json` only
     #: when they differ from their default, so that adding them changed no trajectory
     ADDED_OPTIONS = ("homeostasis_start", "density_smoothing_length", "solver_link_accept_factor",
-                     "solver_residual_force_floor", "solver_projection_guard")
+                     "solver_residual_force_floor", "solver_projection_guard", "solver_newton_settle")
 
     def stream_key(self) -> str:
         """The key of the random streams (:func:`ecmfate.rng.stream`): :meth:`physics_json` with the

@@ -522,7 +522,8 @@ def _links_sumsq(Y, theta, links, ell, L):
 
 
 @njit(cache=True)
-def _project_links_newton(Y, theta, links, ell, L, w_th, tol, max_newton, max_cg, starts, stall_rtol=0.0):
+def _project_links_newton(Y, theta, links, ell, L, w_th, tol, max_newton, max_cg, starts, stall_rtol=0.0,
+                          settle_tol=0.0):
     """Damped Gauss-Newton projection onto Psi = 0 in the metric M^-1, M = diag(1, 1, w_th) per
     fibre: dq = -M J^T lam with (J M J^T + eps I) lam = Psi (cluster-wise PCG to tol/10,
     eps = 1e-9 for the singular systems of redundant link loops), and the step halved until
@@ -531,6 +532,11 @@ def _project_links_newton(Y, theta, links, ell, L, w_th, tol, max_newton, max_cg
     iteration lowers sum |Psi|^2 by less than that fraction: an inconsistent linkage (a loop
     whose attachment points admit no exact solution) has a least-squares floor above tol, which
     Gauss-Newton reaches in a few iterations and then creeps along for all max_newton of them.
+    With settle_tol > 0 it stops as well once max |Psi| <= settle_tol and an iteration lowers
+    sum |Psi|^2 by less than half: near a regular solution Gauss-Newton converges quadratically;
+    on a nearly inconsistent loop whose floor lies between settle_tol and tol it creeps (a captured
+    flattened loop: 200 iterations, fibres moved by 0.9 L_f and W raised by 25, where the first
+    iteration had reached 4e-5 with a move of 0.014; solver_newton_settle).
     Returns (newton iterations, cg iterations, final max |Psi|)."""
     nl = links.shape[0]
     m = Y.shape[0]
@@ -565,8 +571,11 @@ def _project_links_newton(Y, theta, links, ell, L, w_th, tol, max_newton, max_cg
         else:
             break  # no decrease along the Newton direction: give up (the caller checks the error)
         worst = _links_residual(Y, theta, links, ell, L, psi)
-        if stall_rtol > 0.0 and _links_sumsq(Y, theta, links, ell, L) > (1.0 - stall_rtol) * f0:
+        f1 = _links_sumsq(Y, theta, links, ell, L)
+        if stall_rtol > 0.0 and f1 > (1.0 - stall_rtol) * f0:
             break  # at the floor of an inconsistent linkage (the caller checks the error)
+        if worst <= settle_tol and f1 > 0.5 * f0:
+            break  # below settle_tol and no longer converging fast: creeping along a floor
     return newton, cg, worst
 
 
@@ -771,10 +780,12 @@ def links_jacobian_reference(theta, pairs, ell, m):
     return J
 
 
-def project_links_newton_reference(Y, theta, pairs, ell, L, w_th, tol, max_newton):
+def project_links_newton_reference(Y, theta, pairs, ell, L, w_th, tol, max_newton, stall_rtol=0.0, settle_tol=0.0):
     """Dense twin of :func:`_project_links_newton`: dq = -M J^T lam, (J M J^T + 1e-9 I) lam = Psi
     solved directly, step halved (at most 30 times) until sum |Psi|^2 decreases, repeated until
-    max |Psi| <= tol or max_newton iterations. Returns (Y, theta, iterations, max |Psi|)."""
+    max |Psi| <= tol or max_newton iterations, or an iteration lowers sum |Psi|^2 by less than
+    the fraction stall_rtol, or by less than half with max |Psi| <= settle_tol.
+    Returns (Y, theta, iterations, max |Psi|)."""
     Y = np.array(Y, float)
     theta = np.array(theta, float)
     m = len(theta)
@@ -797,6 +808,11 @@ def project_links_newton_reference(Y, theta, pairs, ell, L, w_th, tol, max_newto
                 break
             alpha *= 0.5
         else:
+            break
+        f1 = float(np.sum(psi**2))
+        if stall_rtol > 0.0 and f1 > (1.0 - stall_rtol) * f0:
+            break
+        if np.hypot(psi[:, 0], psi[:, 1]).max(initial=0.0) <= settle_tol and f1 > 0.5 * f0:
             break
     return Y, theta, it, float(np.hypot(psi[:, 0], psi[:, 1]).max(initial=0.0))
 
@@ -963,7 +979,7 @@ def _project(X, R, Y, theta, pairs, ell, L, params: Params, nl: NeighbourLists, 
             idx, sub_starts = _clusters_above(Y, theta, pairs, ell, L, starts, trig)
             nn, cg, _ = _project_links_newton(Y, theta, pairs[idx], ell[idx], L, w_th, tol_l,
                                               params.solver_projection_iter, params.solver_cg_max_iter, sub_starts,
-                                              NEWTON_STALL_RTOL)
+                                              NEWTON_STALL_RTOL, params.solver_newton_settle * trig)
             work += nn + cg
             le = _link_errors_max(Y, theta, pairs, ell, L)
             moved = True
