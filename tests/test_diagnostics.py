@@ -124,6 +124,28 @@ def test_minimiser_options_leave_the_random_streams_unchanged():
     assert not np.array_equal(protocols.initial_network(Params(solver_method="projected_gradient"), 4).Y, a.Y)
 
 
+def test_the_neighbour_skin_changes_neither_the_streams_nor_the_trajectory():
+    """Model version 8: the streams' key holds neighbour_skin at 0.3, since the sorted neighbour lists
+    make a trajectory independent of the skin: a short homeostasis, injury and reconstruction with
+    skins 0.15, 0.3 and 0.6 end in the same state, bit for bit (the lists are rebuilt at other
+    times)."""
+    base = dict(chi_l=0.35, nu_d=0.1, domain_area=144.0, n_fibers=177, N_omega=144, n_cells_target=21,
+                t_homeostasis=2.0, t_reconstruction=1.0, nu_f=2.0, P_f=0.5)
+    p = Params(**base)
+    ends = []
+    for skin in (0.15, 0.3, 0.6):
+        q = p.replace(neighbour_skin=skin)
+        assert q.stream_key() == p.stream_key() and (skin == 0.3) == (q.physics_json() == p.physics_json())
+        h = protocols.homeostasis(q, 3)
+        pre, inj = protocols.injure(h.snapshots[-1], q)
+        s = protocols.reconstruct(pre, inj, q, 3).snapshots[-1]
+        ends.append((s.X, s.R, s.Y, s.theta, s.pairs, s.ell))
+    assert ends[0][0].size and ends[0][4].size
+    for other in ends[1:]:
+        assert all(np.array_equal(a, b) for a, b in zip(ends[1], other))
+    assert all(np.array_equal(a, b) for a, b in zip(ends[1], ends[0]))
+
+
 def test_seeded_start_and_time_series_columns(p):
     run = protocols.homeostasis(p.replace(homeostasis_start="seeded"), 3)
     start = run.snapshots[0]

@@ -165,7 +165,9 @@ class Params:
                             "issue 2 default tolerance")
     link_tol: float = _d(1e-3, "allowed link error |Psi_km| / L_f", "issue 2 default tolerance")
     neighbour_skin: float = _d(0.3, "Verlet skin added to every cut-off of the neighbour lists",
-                               "pure numerics: lists are rebuilt when an agent moved more than skin/2")
+                               "pure numerics: lists are rebuilt when an agent moved more than skin/2; the sorted "
+                               "lists make a trajectory independent of it, and the random streams' key holds it at "
+                               "0.3 (model version 8)")
     # -------------------------------------------------------- tissue / links
     chi_l: float = _p(0.1, "link fraction chi_l = nu_l/(nu_l+nu_d)", symbol="chi_l")
     nu_d: float = _p(1e-3, "unlinking frequency per linked pair", symbol="nu_d")
@@ -427,9 +429,11 @@ class Params:
         since left out. They decide how closely each step reaches its constrained minimum, not the
         model: a run with a tighter tolerance or another safeguard draws the same random numbers as
         the default run, so that a difference between the two is the minimiser's and not another
-        sample's (model version 7; before it, a tolerance changed every draw). Default runs keep
-        their streams."""
+        sample's (model version 7; before it, a tolerance changed every draw). The Verlet skin of the
+        neighbour lists is held too (at 0.3, model version 8): the sorted lists make a trajectory
+        independent of it (tests/test_diagnostics.py). Default runs keep their streams."""
         d = json.loads(self.physics_json())
+        d["neighbour_skin"] = STREAM_KEY_SKIN
         for k in list(d):
             if k.startswith("solver_") and k != "solver_method":
                 if k in STREAM_KEY_SOLVER:
@@ -488,6 +492,10 @@ STREAM_KEY_SOLVER = {
     "solver_residual_rtol": 0.01, "solver_step": 0.001, "solver_step_max_factor": 16.0,
     "solver_theta_factor": 8.333333333333334,
 }
+
+
+#: the Verlet skin in the random streams' key of model versions 1-7 (:meth:`Params.stream_key` holds it)
+STREAM_KEY_SKIN = 0.3
 
 
 def _coerce(f: dataclasses.Field, value: Any) -> Any:
