@@ -33,8 +33,9 @@ def reference_params() -> Params:
 def reference_protocol() -> dict[str, np.ndarray]:
     p = reference_params()
     if "solver_projection_guard" in Params.names():  # not at c4328c0
-        # version 2 had no guard; on since model version 8, it would act wherever a cluster's factor
-        # keeps a round-off pivot (this protocol has none; longer projected-gradient runs do)
+        # version 2 had no guard; on since model version 8, it acts only in this method's recorded
+        # residual, where a cluster's factor keeps a round-off pivot (this protocol has none: with it on,
+        # every array is the same)
         p = p.replace(solver_projection_guard=False)
     h = protocols.homeostasis(p, 3)
     pre, inj = protocols.injure(h.snapshots[-1], p)

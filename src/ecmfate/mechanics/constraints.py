@@ -948,7 +948,9 @@ def _project(X, R, Y, theta, pairs, ell, L, params: Params, nl: NeighbourLists, 
     tolerances: links by Gauss-Seidel sweeps, then Newton-PCG if the sweeps stall (redundant
     link loops); cells by Gauss-Seidel sweeps, rebuilding the lists when cells moved too far.
     The link projection runs when max |Psi| exceeds solver_projection_trigger * link_tol * L_f
-    (with ``per_cluster``, on the clusters above that only). With ``psi`` ((n_links, 2)), also
+    (with ``per_cluster``, on the clusters above that only; their Newton projection stops early below
+    solver_newton_settle times the trigger once it converges slower than halving sum |Psi|^2,
+    :func:`_project_links_newton`). With ``psi`` ((n_links, 2)), also
     psi[c] = Psi_c of the returned configuration (the link errors that decide whether to project
     are those values when no link is projected: one pass over the links instead of two); ``dirs``
     (cos theta, sin theta of the input) spare that pass its trigonometry.
