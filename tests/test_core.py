@@ -56,6 +56,7 @@ def test_from_dict_partial_and_strings():
     ({"solver_link_accept_factor": 0.3}, "solver_link_accept_factor"),
     ({"solver_link_accept_factor": 1.2}, "solver_link_accept_factor"),
     ({"solver_residual_force_floor": -1.0}, "solver_residual_force_floor"),
+    ({"solver_newton_settle": 1.5}, "solver_newton_settle"), ({"solver_newton_settle": -0.1}, "solver_newton_settle"),
 ])
 def test_bad_parameters_name_the_key(bad, word):
     with pytest.raises(ParameterError, match=word):

@@ -295,7 +295,7 @@ class Params:
         for name in nonneg:
             if not getattr(self, name) >= 0:
                 raise ParameterError(f"parameter {name!r} must be >= 0, got {getattr(self, name)!r}")
-        for name in ("chi_l", "P_f", "initial_link_fraction"):
+        for name in ("chi_l", "P_f", "initial_link_fraction", "solver_newton_settle"):
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
                 raise ParameterError(f"parameter {name!r} must lie in [0, 1], got {v!r}")
