@@ -1194,8 +1194,8 @@ def test_projection_guard_refactors_a_cluster_whose_pivot_is_round_off(params):
 
 
 def test_newton_settle_exit_on_a_flattened_loop():
-    """A link cluster captured from a reconstruction step (20 fibres, 26 links: five nearly flat
-    loops of four fibres, sigma_min(J) ~ 4e-6), as Gauss-Seidel left it after a small tangent
+    """A link cluster captured from a reconstruction step (20 fibres, 26 links: five fibre diamonds
+    flattened by the mechanics, sigma_min(J) ~ 4e-6), as Gauss-Seidel left it after a small tangent
     step: its least-squares floor (max |Psi| ~ 4e-5) lies above the projection target (1.2e-5),
     so Newton without the settle exit creeps along the floor for all 200 iterations and moves
     fibres by almost a fibre length (in the run, raising W by 25 at every trial: 400 iterations
