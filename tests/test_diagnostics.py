@@ -141,9 +141,8 @@ def test_the_neighbour_skin_changes_neither_the_streams_nor_the_trajectory():
         s = protocols.reconstruct(pre, inj, q, 3).snapshots[-1]
         ends.append((s.X, s.R, s.Y, s.theta, s.pairs, s.ell))
     assert ends[0][0].size and ends[0][4].size
-    for other in ends[1:]:
+    for other in (ends[0], ends[2]):
         assert all(np.array_equal(a, b) for a, b in zip(ends[1], other))
-    assert all(np.array_equal(a, b) for a, b in zip(ends[1], ends[0]))
 
 
 def test_seeded_start_and_time_series_columns(p):

@@ -1167,10 +1167,9 @@ def test_projection_guard_refactors_a_cluster_whose_pivot_is_round_off(params):
     gradient has M-norm 75 000 against the gradient's 332, which no exact projection can produce.
     With solver_projection_guard the cluster is factored again with a larger pivot threshold."""
     t = _captured_relax_input("round_off_pivot_state")
-    p = Params()
-    assert p.solver_projection_guard  # on by default since model version 8
-    q = p
-    p = p.replace(solver_projection_guard=False)
+    q = Params()
+    assert q.solver_projection_guard  # on by default since model version 8
+    p = q.replace(solver_projection_guard=False)
     assert M.stationarity_residual(t, p) > 100.0  # the garbage projection
     rho = M.stationarity_residual(t, q)
     assert rho < 0.1

@@ -571,11 +571,12 @@ def _project_links_newton(Y, theta, links, ell, L, w_th, tol, max_newton, max_cg
         else:
             break  # no decrease along the Newton direction: give up (the caller checks the error)
         worst = _links_residual(Y, theta, links, ell, L, psi)
-        f1 = _links_sumsq(Y, theta, links, ell, L)
-        if stall_rtol > 0.0 and f1 > (1.0 - stall_rtol) * f0:
-            break  # at the floor of an inconsistent linkage (the caller checks the error)
-        if worst <= settle_tol and f1 > 0.5 * f0:
-            break  # below settle_tol and no longer converging fast: creeping along a floor
+        if stall_rtol > 0.0 or settle_tol > 0.0:
+            f1 = _links_sumsq(Y, theta, links, ell, L)
+            if stall_rtol > 0.0 and f1 > (1.0 - stall_rtol) * f0:
+                break  # at the floor of an inconsistent linkage (the caller checks the error)
+            if worst <= settle_tol and f1 > 0.5 * f0:
+                break  # below settle_tol and no longer converging fast: creeping along a floor
     return newton, cg, worst
 
 
