@@ -950,9 +950,12 @@ def test_cluster_link_errors_and_clusters_above_match_brute_force(params):
     M._cluster_link_errors(Y, th, pairs, ell, t.box_length, starts, got)
     np.testing.assert_allclose(got, want, rtol=1e-12)
     tol = float(np.median(want))
-    idx, sub = M._clusters_above(Y, th, pairs, ell, t.box_length, starts, tol)
+    idx, sub, ids = M._clusters_above(Y, th, pairs, ell, t.box_length, starts, tol)
     above = [q for q in range(len(want)) if want[q] > tol]
     assert 0 < len(above) < len(want)
+    assert ids.tolist() == above
+    idx2, sub2 = M._cluster_links(starts, want > tol)
+    assert np.array_equal(idx2, idx) and np.array_equal(sub2, sub)
     assert idx.tolist() == [c for q in above for c in range(starts[q], starts[q + 1])]
     assert np.diff(sub).tolist() == [int(starts[q + 1] - starts[q]) for q in above]
     fc = M._fibre_clusters(pairs, starts, t.n_fibers)
@@ -1228,3 +1231,110 @@ def test_newton_settle_exit_on_a_flattened_loop():
     # singular system their steps differ by ~1e-6 (of moves ~0.05)
     np.testing.assert_allclose(Y, rY, atol=1e-5)
     np.testing.assert_allclose(th, rth, atol=1e-5)
+
+
+def _inconsistent_loop():
+    """A link cluster captured from the third kind of slow window of the version 8 grid (regular
+    tissue, nu_f* 2, P_f 0.4, nu_D* 1, seed 1, the step at t = 57.05): 12 fibres, 17 links, two thin
+    four-fibre loops and a fibre linked to all four fibres of one of them; J is rank-deficient and the
+    loops are nearly inconsistent (least-squares floor of max |Psi| ~ 4.2e-4, between the settle
+    level 3e-4 and the trigger 6e-4). ``Y``, ``theta``: after a tangent step of 1e-4 from its rest
+    state ``Y_rest``, ``theta_rest`` (max |Psi| exactly at the trigger there, just above it after the
+    step)."""
+    from pathlib import Path
+
+    from ecmfate.mechanics.constraints import _link_clusters
+
+    d = dict(np.load(Path(__file__).parent / "data" / "inconsistent_loop_cluster.npz"))
+    order, starts = _link_clusters(d["pairs"], len(d["theta"]))
+    d["pairs"], d["ell"], d["starts"] = d["pairs"][order], d["ell"][order], starts
+    return d
+
+
+def test_an_inconsistent_loop_is_marked_and_then_projected_only_above_the_acceptance_bound():
+    """With the default trigger, the per-cluster projection of the captured loop ends in a Newton
+    creep along its floor (above the settle level): fibres move by ~0.2 (in the run, +2.2 in W at
+    every trial that moved the cluster, so that every step from t = 57 to 63 took 400 iterations), and
+    the cluster is marked. With the raised trigger (the acceptance bound), the same trial leaves it
+    untouched, and a displacement beyond that bound is projected back within it by Gauss-Seidel
+    alone with moves over ten times smaller (0.0017 against 0.047), the cluster not marked again."""
+    d = _inconsistent_loop()
+    p = Params()
+    L, pairs, ell, starts = float(d["L"]), d["pairs"], d["ell"], d["starts"]
+    trig, wide = float(d["trigger"]), float(d["wide"])
+    assert trig == pytest.approx(p.solver_projection_trigger * p.link_tol * p.L_f)
+    assert wide == pytest.approx(p.solver_link_accept_factor * p.link_tol * p.L_f)
+
+    def project(Y, th, trigger):
+        Y, th = Y.copy(), th.copy()
+        stalled = np.zeros(len(starts) - 1, np.bool_)
+        le = M._link_errors_max(Y, th, pairs, ell, L)
+        work, le_after, moved = M.constraints._project_cluster_group(Y, th, pairs, ell, L, p, starts, le, trigger,
+                                                                    p.solver_newton_settle * trigger, stalled)
+        return Y, th, le, le_after, moved, bool(stalled[0]), work
+
+    def move(Y, th, Y0, th0):
+        return float(np.max(np.hypot(*(Y - Y0).T) + 0.5 * p.L_f * np.abs(th - th0)))
+
+    Y0, th0 = d["Y"], d["theta"]
+    Y, th, le, le_after, moved, stalled, work = project(Y0, th0, trig)
+    assert trig < le < 1.01 * trig
+    assert moved and stalled and le_after > p.solver_newton_settle * trig and work > 1000
+    assert move(Y, th, Y0, th0) > 0.1  # the creep
+    Y, th, _, le_after, moved, stalled, work = project(Y0, th0, wide)
+    assert not moved and not stalled and work == 0 and np.array_equal(Y, Y0) and np.array_equal(th, th0)
+    # displaced beyond the acceptance bound: projected within it, cheaply, and not marked
+    rng = np.random.default_rng(1)
+    Yd = d["Y_rest"] + rng.normal(0.0, 1e-3, Y0.shape)
+    Yw, thw, le, le_after, moved, stalled, _ = project(Yd, d["theta_rest"], wide)
+    assert le > 2 * wide and moved and not stalled and le_after <= wide
+    Yn, thn, _, _, _, stalled_n, _ = project(Yd, d["theta_rest"], trig)
+    assert stalled_n
+    assert 10 * move(Yw, thw, Yd, d["theta_rest"]) < move(Yn, thn, Yd, d["theta_rest"])
+
+
+def test_projection_with_raised_clusters(params):
+    """_project with a mask of raised clusters: none raised is the plain per-cluster projection bit
+    for bit; a raised cluster within the acceptance bound is left as it is, one beyond it is brought
+    within it; the other clusters are projected as without the mask (Gauss-Seidel here, which is
+    cluster by cluster)."""
+    t = _linked_tissue(params, 22)
+    order, starts = M._link_clusters(t.pairs, t.n_fibers)
+    pairs, ell = t.pairs[order], t.ell[order]
+    L = t.box_length
+    p = params
+    rng = np.random.default_rng(4)
+    Y0 = t.Y + rng.normal(0, 6e-4, t.Y.shape)
+    th0 = t.theta.copy()
+    err = np.empty(len(starts) - 1)
+    M._cluster_link_errors(Y0, th0, pairs, ell, L, starts, err)
+    trig = p.solver_projection_trigger * p.link_tol * p.L_f
+    wide = p.solver_link_accept_factor * p.link_tol * p.L_f
+    between = (err > trig) & (err <= wide)
+    beyond = err > wide
+    assert between.sum() >= 2 and beyond.sum() >= 2
+    fc = M._fibre_clusters(pairs, starts, t.n_fibers)
+    nl = M.update_neighbour_lists(None, t, p)
+
+    def project(raised):
+        X, Y, th = t.X.copy(), Y0.copy(), th0.copy()
+        out = M.constraints._project(X, t.R, Y, th, pairs, ell, L, p, nl, starts, per_cluster=True, raised=raised)
+        return Y, th, out
+
+    Ya, tha, a = project(None)
+    Yb, thb, b = project(np.zeros(len(err), np.bool_))
+    assert np.array_equal(Ya, Yb) and np.array_equal(tha, thb) and a == b
+    raised = between.copy()
+    raised[np.flatnonzero(beyond)[0]] = True
+    Yr, thr, r = project(raised.copy())
+    after = np.empty_like(err)
+    M._cluster_link_errors(Yr, thr, pairs, ell, L, starts, after)
+    assert r[2] * p.L_f <= wide
+    for q in range(len(err)):
+        f = fc == q
+        if raised[q] and err[q] <= wide:
+            assert np.array_equal(Yr[f], Y0[f]) and np.array_equal(thr[f], th0[f])
+        elif raised[q]:
+            assert after[q] <= wide and not np.array_equal(Yr[f], Y0[f])
+        else:
+            assert np.array_equal(Yr[f], Ya[f]) and np.array_equal(thr[f], tha[f])

@@ -35,7 +35,11 @@ except PackageNotFoundError:  # running from a source tree without installation
 #: and converge slower than halving sum |Psi|^2 (solver_newton_settle: it crept along the floor of
 #: nearly inconsistent flattened loops, moving fibres by up to a fibre length, the cause of the v7
 #: grid's slow windows), and solver_projection_guard is on: other trajectories, the same draws.
-MODEL_VERSION = "8"
+#: 9: a link cluster whose per-cluster Newton projection ends above its settle level (a nearly
+#: inconsistent loop, least-squares floor between the settle level and the trigger) is projected for
+#: the rest of the relax only above the acceptance bound (solver_raise_stalled_trigger: the v8 grid's
+#: third kind of slow window); runs in which no cluster stalls so are version 8's bit for bit.
+MODEL_VERSION = "9"
 
 from .params import ParameterError, Params  # noqa: E402
 from .state import Tissue  # noqa: E402

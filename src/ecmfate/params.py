@@ -159,6 +159,16 @@ class Params:
                                      "moving fibres by up to a fibre length; the trial is rejected, and every step "
                                      "of the v7 grid's two slow windows took 400 iterations (docs/performance.md). "
                                      "Half the trigger keeps the hysteresis below it")
+    solver_raise_stalled_trigger: bool = _d(True, "in the per-cluster projection of 'lbfgs', a link cluster whose "
+                                            "Newton projection ends above its settle level (solver_newton_settle "
+                                            "times the trigger) is, for the rest of the relax, projected only above "
+                                            "the acceptance bound solver_link_accept_factor * link_tol * L_f (and "
+                                            "settles below that bound times solver_newton_settle)",
+                                            "pure numerics (model version 9): a nearly inconsistent link loop whose "
+                                            "least-squares floor lies between the settle level and the trigger is "
+                                            "re-projected, at a cost in W, by nearly every trial that moves it; the "
+                                            "third kind of slow window of the v8 grid (every step at the cap for "
+                                            "t = 57-63 of a regular job, docs/performance.md)")
     solver_lbfgs_memory: int = _d(8, "number of (step, gradient change) pairs kept by the 'lbfgs' minimiser",
                                   "pure numerics: usual L-BFGS range 5-20")
     overlap_tol: float = _d(1e-3, "allowed relative cell overlap (R_i+R_j-|X_i-X_j|)/(R_i+R_j)",
@@ -420,7 +430,8 @@ class Params:
     #: options added after the random streams were fixed: they enter :meth:`physics_json` only
     #: when they differ from their default, so that adding them changed no trajectory
     ADDED_OPTIONS = ("homeostasis_start", "density_smoothing_length", "solver_link_accept_factor",
-                     "solver_residual_force_floor", "solver_projection_guard", "solver_newton_settle")
+                     "solver_residual_force_floor", "solver_projection_guard", "solver_newton_settle",
+                     "solver_raise_stalled_trigger")
 
     def stream_key(self) -> str:
         """The key of the random streams (:func:`ecmfate.rng.stream`): :meth:`physics_json` with the

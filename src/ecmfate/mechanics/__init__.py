@@ -49,6 +49,7 @@ from .constraints import (  # noqa: F401
                           DIRECT_MAX_LINKS,
                           _cell_overlaps,
                           _cluster_link_errors,
+                          _cluster_links,
                           _clusters_above,
                           _link_clusters,
                           _link_error,

@@ -904,11 +904,13 @@ def _cluster_link_errors(Y, theta, links, ell, L, starts, out):
 
 @njit(cache=True)
 def _clusters_above(Y, theta, links, ell, L, starts, tol):
-    """The links of the clusters whose max |Psi| exceeds tol: (link indices, cluster starts)."""
+    """The links of the clusters whose max |Psi| exceeds tol: (link indices, cluster starts, the
+    clusters' indices q)."""
     err = np.empty(starts.shape[0] - 1)
     _cluster_link_errors(Y, theta, links, ell, L, starts, err)
     idx = np.empty(links.shape[0], np.int64)
     sub_starts = [0]
+    ids = []
     n = 0
     for q in range(starts.shape[0] - 1):
         if err[q] > tol:
@@ -916,7 +918,16 @@ def _clusters_above(Y, theta, links, ell, L, starts, tol):
                 idx[n] = c
                 n += 1
             sub_starts.append(n)
-    return idx[:n], np.array(sub_starts, np.int64)
+            ids.append(q)
+    return idx[:n], np.array(sub_starts, np.int64), np.array(ids, np.int64)
+
+
+def _cluster_links(starts, mask):
+    """The links of the clusters q with mask[q] (links grouped by cluster): (link indices, cluster
+    starts), as :func:`_clusters_above` returns them."""
+    sizes = np.diff(starts)
+    idx = np.flatnonzero(np.repeat(mask, sizes))
+    return idx, np.concatenate(([0], np.cumsum(sizes[mask]))).astype(np.int64)
 
 
 def constraint_violations(tissue: Tissue, params: Params | None = None) -> tuple[float, float]:
@@ -943,15 +954,48 @@ def _violations(X, R, Y, theta, pairs, ell, L, params: Params, nl: NeighbourList
     return ov, le
 
 
+def _project_cluster_group(Y, theta, pairs, ell, L, params: Params, starts, le, trigger, settle_tol, stalled):
+    """The per-cluster link projection of :func:`_project` on one group of clusters (links
+    ``pairs``, ``ell`` grouped by ``starts``; ``le`` their max |Psi|): Gauss-Seidel sweeps on the
+    clusters above ``trigger``, then Newton-PCG on those the sweeps left above it, stopping early
+    below ``settle_tol`` (:func:`_project_links_newton`). With ``stalled`` (bool per cluster of the
+    group), marks the clusters whose Newton projection ended above ``settle_tol``. Returns (work,
+    max |Psi|, whether anything was projected)."""
+    w_th = params.solver_theta_factor
+    tol_l = params.solver_projection_tol_factor * params.link_tol * params.L_f
+    work = 0
+    if le <= trigger:
+        return work, le, False
+    s, le = _project_links_gs(Y, theta, pairs, ell, L, w_th, tol_l, params.solver_gs_sweeps, starts, trigger)
+    work += s
+    if le > trigger:
+        # Newton-PCG on the clusters that Gauss-Seidel left above the trigger, only them
+        idx, sub_starts, ids = _clusters_above(Y, theta, pairs, ell, L, starts, trigger)
+        pn, en = pairs[idx], ell[idx]
+        nn, cg, worst = _project_links_newton(Y, theta, pn, en, L, w_th, tol_l, params.solver_projection_iter,
+                                              params.solver_cg_max_iter, sub_starts, NEWTON_STALL_RTOL, settle_tol)
+        work += nn + cg
+        if stalled is not None and worst > settle_tol:
+            err = np.empty(len(ids))
+            _cluster_link_errors(Y, theta, pn, en, L, sub_starts, err)
+            stalled[ids[err > settle_tol]] = True
+        le = _link_errors_max(Y, theta, pairs, ell, L)
+    return work, le, True
+
+
 def _project(X, R, Y, theta, pairs, ell, L, params: Params, nl: NeighbourLists, starts, initial: bool = False,
-             per_cluster: bool = False, psi=None, dirs=None):
+             per_cluster: bool = False, psi=None, dirs=None, raised=None):
     """Project (in place) onto the constraints, to solver_projection_tol_factor times the
     tolerances: links by Gauss-Seidel sweeps, then Newton-PCG if the sweeps stall (redundant
     link loops); cells by Gauss-Seidel sweeps, rebuilding the lists when cells moved too far.
     The link projection runs when max |Psi| exceeds solver_projection_trigger * link_tol * L_f
     (with ``per_cluster``, on the clusters above that only; their Newton projection stops early below
     solver_newton_settle times the trigger once it converges slower than halving sum |Psi|^2,
-    :func:`_project_links_newton`). With ``psi`` ((n_links, 2)), also
+    :func:`_project_links_newton`). ``raised`` (bool per cluster, with ``per_cluster``): the clusters
+    whose trigger is raised to the acceptance bound solver_link_accept_factor * link_tol * L_f
+    (their settle level with it); a cluster whose Newton projection ends above its settle level (a
+    nearly inconsistent loop whose least-squares floor lies there) is marked in it, in place
+    (solver_raise_stalled_trigger, model version 9). With ``psi`` ((n_links, 2)), also
     psi[c] = Psi_c of the returned configuration (the link errors that decide whether to project
     are those values when no link is projected: one pass over the links instead of two); ``dirs``
     (cos theta, sin theta of the input) spare that pass its trigonometry.
@@ -972,20 +1016,34 @@ def _project(X, R, Y, theta, pairs, ell, L, params: Params, nl: NeighbourLists, 
         else:
             le = _links_residual_dirs(Y, dirs[0], dirs[1], pairs, ell, L, psi)
         trigger = params.solver_projection_trigger * params.link_tol * params.L_f
-        trig = trigger if per_cluster else 0.0
-        if le > trigger:
-            s, le = _project_links_gs(Y, theta, pairs, ell, L, w_th, tol_l, params.solver_gs_sweeps, starts, trig)
-            work += s
-            moved = True
-        if per_cluster and le > trig:
-            # Newton-PCG on the clusters that Gauss-Seidel left above the trigger, only them
-            idx, sub_starts = _clusters_above(Y, theta, pairs, ell, L, starts, trig)
-            nn, cg, _ = _project_links_newton(Y, theta, pairs[idx], ell[idx], L, w_th, tol_l,
-                                              params.solver_projection_iter, params.solver_cg_max_iter, sub_starts,
-                                              NEWTON_STALL_RTOL, params.solver_newton_settle * trig)
-            work += nn + cg
-            le = _link_errors_max(Y, theta, pairs, ell, L)
-            moved = True
+        settle = params.solver_newton_settle
+        if not per_cluster:
+            if le > trigger:
+                s, le = _project_links_gs(Y, theta, pairs, ell, L, w_th, tol_l, params.solver_gs_sweeps, starts)
+                work += s
+                moved = True
+        elif raised is None or not raised.any():
+            work, le, moved = _project_cluster_group(Y, theta, pairs, ell, L, params, starts, le, trigger,
+                                                     settle * trigger, raised)
+        else:
+            # two groups, each with its own trigger (the clusters are independent: the same numbers as
+            # one pass with a trigger per cluster)
+            wide = params.solver_link_accept_factor * params.link_tol * params.L_f
+            le = 0.0
+            for group, trig in ((~raised, trigger), (raised, wide)):
+                idx, sub = _cluster_links(starts, group)
+                if not len(idx):
+                    continue
+                pg, eg = pairs[idx], ell[idx]
+                stalled = np.zeros(len(sub) - 1, np.bool_) if trig == trigger else None
+                w_, le_g, moved_g = _project_cluster_group(Y, theta, pg, eg, L, params, sub,
+                                                           _link_errors_max(Y, theta, pg, eg, L), trig,
+                                                           settle * trig, stalled)
+                work += w_
+                moved = moved or moved_g
+                le = max(le, le_g)
+                if stalled is not None and stalled.any():
+                    raised[np.flatnonzero(group)[stalled]] = True
         # Newton only when Gauss-Seidel stalls above the tolerance (or, for the start, the trigger):
         # on a nearly degenerate link loop it may move the fibres far
         if le > (params.solver_projection_trigger if initial else 1.0) * params.link_tol * params.L_f:

@@ -393,6 +393,7 @@ class _Ctx:
     psi_cur_valid: bool = False  # psi_cur already holds Psi of the current iterate (the accepted trial's)
     track_best: bool = True      # _accept keeps a copy of the lowest-W iterate (lbfgs returns its last)
     dirs: tuple | None = None  # (cos theta, sin theta) of the current iterate, when at hand
+    raised: np.ndarray | None = None  # per cluster: is its link trigger raised (solver_raise_stalled_trigger)
     long_projection: np.ndarray | None = None  # per cluster: did the last trial's projection move it
     fc: np.ndarray | None = None                # further than its step? (fc: the fibres' clusters)
 
@@ -455,7 +456,7 @@ def _try(c: _Ctx, dX, dY, dth, tau, tau_th):
     dirs = directions(tht)  # cos, sin of the trial's angles, shared by the kernels below
     w_, ov_t, le_t, links_moved = _project(Xt, c.R, Yt, tht, c.pairs, c.ell, c.L, p, c.nl, c.starts,
                                            per_cluster=c.per_cluster, psi=c.psi_t if c.merit_mu is not None else None,
-                                           dirs=dirs)
+                                           dirs=dirs, raised=c.raised)
     if links_moved:
         dirs = directions(tht)
     if c.long_projection is not None:
@@ -660,6 +661,8 @@ def _loop_lbfgs(c: _Ctx) -> None:
         c.psi_cur = np.zeros((len(c.pairs), 2))
         c.psi_t = np.zeros((len(c.pairs), 2))
         c.long_projection = np.zeros(len(c.starts) - 1, np.bool_)
+        if p.solver_raise_stalled_trigger:
+            c.raised = np.zeros(len(c.starts) - 1, np.bool_)
         c.fc = fc
     while c.iterations < p.solver_max_iter:
         c.iterations += 1
