@@ -1026,16 +1026,16 @@ def _project(X, R, Y, theta, pairs, ell, L, params: Params, nl: NeighbourLists, 
             work, le, moved = _project_cluster_group(Y, theta, pairs, ell, L, params, starts, le, trigger,
                                                      settle * trigger, raised)
         else:
-            # two groups, each with its own trigger (the clusters are independent: the same numbers as
-            # one pass with a trigger per cluster)
+            # two groups, each with its own trigger: Gauss-Seidel goes cluster by cluster, Newton takes
+            # the clusters of a group together (as the ungrouped projection takes them all)
             wide = params.solver_link_accept_factor * params.link_tol * params.L_f
             le = 0.0
-            for group, trig in ((~raised, trigger), (raised, wide)):
+            for group, trig, mark in ((~raised, trigger, True), (raised, wide, False)):
                 idx, sub = _cluster_links(starts, group)
                 if not len(idx):
                     continue
                 pg, eg = pairs[idx], ell[idx]
-                stalled = np.zeros(len(sub) - 1, np.bool_) if trig == trigger else None
+                stalled = np.zeros(len(sub) - 1, np.bool_) if mark else None
                 w_, le_g, moved_g = _project_cluster_group(Y, theta, pg, eg, L, params, sub,
                                                            _link_errors_max(Y, theta, pg, eg, L), trig,
                                                            settle * trig, stalled)
