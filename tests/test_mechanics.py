@@ -1251,53 +1251,59 @@ def _inconsistent_loop():
     return d
 
 
-def test_an_inconsistent_loop_is_marked_and_then_projected_only_above_the_acceptance_bound():
-    """With the default trigger, the per-cluster projection of the captured loop ends in a Newton
-    creep along its floor (above the settle level): fibres move by ~0.2 (in the run, +2.2 in W at
-    every trial that moved the cluster, so that every step from t = 57 to 63 took 400 iterations), and
-    the cluster is marked. With the raised trigger (the acceptance bound), the same trial leaves it
-    untouched, and a displacement beyond that bound is projected back within it by Gauss-Seidel
-    alone with moves over ten times smaller (0.0017 against 0.047), the cluster not marked again."""
+def test_an_inconsistent_loop_is_marked_and_then_held_at_its_link_errors():
+    """With the default trigger, the per-cluster projection of the captured loop after a tangent
+    step ends in a Newton creep along its floor (above the settle level): fibres move by ~0.2 (in the
+    run, +2.2 in W at every trial that moved the cluster: every step from t = 57 to 63 took 400
+    iterations), and the cluster is marked. Held at the link errors of its rest state instead, the
+    same trial projects back onto them with a move of O(h^2) for a step of length h; the kernel and
+    its dense twin agree."""
     d = _inconsistent_loop()
     p = Params()
     L, pairs, ell, starts = float(d["L"]), d["pairs"], d["ell"], d["starts"]
-    trig, wide = float(d["trigger"]), float(d["wide"])
+    w, tol = float(d["w_th"]), float(d["tol"])
+    trig = float(d["trigger"])
     assert trig == pytest.approx(p.solver_projection_trigger * p.link_tol * p.L_f)
-    assert wide == pytest.approx(p.solver_link_accept_factor * p.link_tol * p.L_f)
-
-    def project(Y, th, trigger):
-        Y, th = Y.copy(), th.copy()
-        stalled = np.zeros(len(starts) - 1, np.bool_)
-        le = M._link_errors_max(Y, th, pairs, ell, L)
-        work, le_after, moved = M.constraints._project_cluster_group(Y, th, pairs, ell, L, p, starts, le, trigger,
-                                                                    p.solver_newton_settle * trigger, stalled)
-        return Y, th, le, le_after, moved, bool(stalled[0]), work
+    assert tol == pytest.approx(p.solver_projection_tol_factor * p.link_tol * p.L_f)
 
     def move(Y, th, Y0, th0):
         return float(np.max(np.hypot(*(Y - Y0).T) + 0.5 * p.L_f * np.abs(th - th0)))
 
     Y0, th0 = d["Y"], d["theta"]
-    Y, th, le, le_after, moved, stalled, work = project(Y0, th0, trig)
+    Y, th = Y0.copy(), th0.copy()
+    stalled = np.zeros(len(starts) - 1, np.bool_)
+    le = M._link_errors_max(Y, th, pairs, ell, L)
+    work, le_after, moved = M.constraints._project_cluster_group(Y, th, pairs, ell, L, p, starts, le, trig,
+                                                                p.solver_newton_settle * trig, stalled)
     assert trig < le < 1.01 * trig
-    assert moved and stalled and le_after > p.solver_newton_settle * trig and work > 1000
+    assert moved and stalled[0] and le_after > p.solver_newton_settle * trig and work > 1000
     assert move(Y, th, Y0, th0) > 0.1  # the creep
-    Y, th, _, le_after, moved, stalled, work = project(Y0, th0, wide)
-    assert not moved and not stalled and work == 0 and np.array_equal(Y, Y0) and np.array_equal(th, th0)
-    # displaced beyond the acceptance bound: projected within it, cheaply, and not marked
-    rng = np.random.default_rng(1)
-    Yd = d["Y_rest"] + rng.normal(0.0, 1e-3, Y0.shape)
-    Yw, thw, le, le_after, moved, stalled, _ = project(Yd, d["theta_rest"], wide)
-    assert le > 2 * wide and moved and not stalled and le_after <= wide
-    Yn, thn, _, _, _, stalled_n, _ = project(Yd, d["theta_rest"], trig)
-    assert stalled_n
-    assert 10 * move(Yw, thw, Yd, d["theta_rest"]) < move(Yn, thn, Yd, d["theta_rest"])
+    # held at the rest state's Psi: steps of length h (along the captured one) come back by O(h^2)
+    Yr, thr = d["Y_rest"], d["theta_rest"]
+    psi_ref = M.links_residual_reference(Yr, thr, pairs, ell, L)
+    step = move(Y0, th0, Yr, thr)  # the captured tangent step (1.2e-3)
+    moves = []
+    for h in (10.0, 30.0, 100.0):  # x the captured step
+        Ys, ths = Yr + h * (Y0 - Yr), thr + h * (th0 - thr)
+        Y, th = Ys.copy(), ths.copy()
+        nn, _, worst = M.constraints._hold_links_newton(Y, th, pairs, ell, L, w, psi_ref, tol, 200, 1000, starts)
+        assert 1 <= nn <= 3 and worst <= tol
+        rY, rth, rn, rworst = M.constraints.hold_links_newton_reference(Ys, ths, pairs, ell, L, w, psi_ref, tol, 200)
+        assert rn == nn and rworst <= tol
+        moves.append(move(Y, th, Ys, ths))
+        # PCG to tol / 10 against the dense solve: J is rank-deficient, so the two corrections may
+        # differ along its near-null space (by ~10 % of the move), not in size
+        assert move(rY, rth, Ys, ths) == pytest.approx(moves[-1], rel=0.05)
+        assert move(Y, th, rY, rth) <= 0.2 * moves[-1]
+    assert moves[2] < 0.05 * 100.0 * step  # a short move back, where Psi = 0 needed 0.2 after a step of 1.2e-3
+    assert 7 < moves[1] / moves[0] < 11 and 9 < moves[2] / moves[1] < 13  # O(h^2): 9 and 11.1
 
 
-def test_projection_with_raised_clusters(params):
-    """_project with a mask of raised clusters: none raised is the plain per-cluster projection bit
-    for bit; a raised cluster within the acceptance bound is left as it is, one beyond it is brought
-    within it; the other clusters are projected as without the mask (Gauss-Seidel here, which is
-    cluster by cluster)."""
+def test_projection_with_held_clusters(params):
+    """_project with a mask of held clusters: an empty mask is the plain per-cluster projection bit
+    for bit; a held cluster is projected back onto its psi_ref (here its displaced link errors
+    themselves: untouched, and another psi_ref: reached); the other clusters are projected as
+    without the mask (Gauss-Seidel here, which is cluster by cluster)."""
     t = _linked_tissue(params, 22)
     order, starts = M._link_clusters(t.pairs, t.n_fibers)
     pairs, ell = t.pairs[order], t.ell[order]
@@ -1309,32 +1315,37 @@ def test_projection_with_raised_clusters(params):
     err = np.empty(len(starts) - 1)
     M._cluster_link_errors(Y0, th0, pairs, ell, L, starts, err)
     trig = p.solver_projection_trigger * p.link_tol * p.L_f
-    wide = p.solver_link_accept_factor * p.link_tol * p.L_f
-    between = (err > trig) & (err <= wide)
-    beyond = err > wide
-    assert between.sum() >= 2 and beyond.sum() >= 2
+    tol = p.solver_projection_tol_factor * p.link_tol * p.L_f
+    assert (err > trig).sum() >= 4
     fc = M._fibre_clusters(pairs, starts, t.n_fibers)
     nl = M.update_neighbour_lists(None, t, p)
 
-    def project(raised):
+    def project(raised, psi_ref=None):
         X, Y, th = t.X.copy(), Y0.copy(), th0.copy()
-        out = M.constraints._project(X, t.R, Y, th, pairs, ell, L, p, nl, starts, per_cluster=True, raised=raised)
+        out = M.constraints._project(X, t.R, Y, th, pairs, ell, L, p, nl, starts, per_cluster=True, raised=raised,
+                                     psi_ref=psi_ref)
         return Y, th, out
 
     Ya, tha, a = project(None)
     Yb, thb, b = project(np.zeros(len(err), np.bool_))
     assert np.array_equal(Ya, Yb) and np.array_equal(tha, thb) and a == b
-    raised = between.copy()
-    raised[np.flatnonzero(beyond)[0]] = True
-    Yr, thr, r = project(raised.copy())
-    after = np.empty_like(err)
-    M._cluster_link_errors(Yr, thr, pairs, ell, L, starts, after)
-    assert r[2] * p.L_f <= wide
+    # held clusters lie within the acceptance bound in a relax (accepted iterates do)
+    above = np.flatnonzero((err > trig) & (err <= p.solver_link_accept_factor * p.link_tol * p.L_f))
+    assert len(above) >= 2
+    held = np.zeros(len(err), np.bool_)
+    held[above[:2]] = True
+    psi0 = M.links_residual_reference(Y0, th0, pairs, ell, L)
+    psi_ref = psi0.copy()
+    q1 = above[1]
+    psi_ref[starts[q1]:starts[q1 + 1]] *= 0.5  # the second held cluster is asked to halve its errors
+    Yr, thr, r = project(held.copy(), psi_ref)
+    psi = M.links_residual_reference(Yr, thr, pairs, ell, L)
     for q in range(len(err)):
         f = fc == q
-        if raised[q] and err[q] <= wide:
+        if q == above[0]:
             assert np.array_equal(Yr[f], Y0[f]) and np.array_equal(thr[f], th0[f])
-        elif raised[q]:
-            assert after[q] <= wide and not np.array_equal(Yr[f], Y0[f])
+        elif q == q1:
+            sl = slice(starts[q], starts[q + 1])
+            assert np.max(np.hypot(*(psi[sl] - psi_ref[sl]).T)) <= tol and not np.array_equal(Yr[f], Y0[f])
         else:
             assert np.array_equal(Yr[f], Ya[f]) and np.array_equal(thr[f], tha[f])

@@ -39,7 +39,11 @@ except PackageNotFoundError:  # running from a source tree without installation
 #: inconsistent loop, least-squares floor between the settle level and the trigger) is projected for
 #: the rest of the relax only above the acceptance bound (solver_raise_stalled_trigger: the v8 grid's
 #: third kind of slow window); runs in which no cluster stalls so are version 8's bit for bit.
-MODEL_VERSION = "9"
+#: 10: instead, such a cluster is held for the rest of the relax at the link errors of the iterate
+#: it had (every trial projected back onto that Psi, not onto Psi = 0: a set through the iterate, where
+#: Psi = 0 had only a least-squares floor; solver_hold_stalled_clusters). Version 9's raised trigger
+#: met the same stall at the acceptance bound (the v9 grid's fourth kind of slow window).
+MODEL_VERSION = "10"
 
 from .params import ParameterError, Params  # noqa: E402
 from .state import Tissue  # noqa: E402

@@ -159,16 +159,18 @@ class Params:
                                      "moving fibres by up to a fibre length; the trial is rejected, and every step "
                                      "of the v7 grid's two slow windows took 400 iterations (docs/performance.md). "
                                      "Half the trigger keeps the hysteresis below it")
-    solver_raise_stalled_trigger: bool = _d(True, "in the per-cluster projection of 'lbfgs', a link cluster whose "
+    solver_hold_stalled_clusters: bool = _d(True, "in the per-cluster projection of 'lbfgs', a link cluster whose "
                                             "Newton projection ends above its settle level (solver_newton_settle "
-                                            "times the trigger) is, for the rest of the relax, projected only above "
-                                            "the acceptance bound solver_link_accept_factor * link_tol * L_f (and "
-                                            "settles below that bound times solver_newton_settle)",
-                                            "pure numerics (model version 9): a nearly inconsistent link loop whose "
-                                            "least-squares floor lies between the settle level and the trigger is "
-                                            "re-projected, at a cost in W, by nearly every trial that moves it; the "
-                                            "third kind of slow window of the v8 grid (every step at the cap for "
-                                            "t = 57-63 of a regular job, docs/performance.md)")
+                                            "times the trigger) is, for the rest of the relax, held at the link "
+                                            "errors Psi of the iterate it had then: every trial is projected back "
+                                            "onto that Psi (not onto Psi = 0)",
+                                            "pure numerics (model version 10): on a nearly inconsistent link loop "
+                                            "Psi = 0 has no solution near the iterate, only a least-squares floor, "
+                                            "and a projection towards it moves fibres far at any step length; the "
+                                            "set of the iterate's own Psi passes through it, with the same tangent "
+                                            "space, and a step of length h projects back onto it with a move of "
+                                            "O(h^2). The third and fourth kinds of slow window (v8 and v9 grids, "
+                                            "docs/performance.md)")
     solver_lbfgs_memory: int = _d(8, "number of (step, gradient change) pairs kept by the 'lbfgs' minimiser",
                                   "pure numerics: usual L-BFGS range 5-20")
     overlap_tol: float = _d(1e-3, "allowed relative cell overlap (R_i+R_j-|X_i-X_j|)/(R_i+R_j)",
@@ -431,7 +433,7 @@ class Params:
     #: when they differ from their default, so that adding them changed no trajectory
     ADDED_OPTIONS = ("homeostasis_start", "density_smoothing_length", "solver_link_accept_factor",
                      "solver_residual_force_floor", "solver_projection_guard", "solver_newton_settle",
-                     "solver_raise_stalled_trigger")
+                     "solver_hold_stalled_clusters")
 
     def stream_key(self) -> str:
         """The key of the random streams (:func:`ecmfate.rng.stream`): :meth:`physics_json` with the

@@ -581,6 +581,106 @@ def _project_links_newton(Y, theta, links, ell, L, w_th, tol, max_newton, max_cg
 
 
 @njit(cache=True)
+def _links_offset_residual(Y, theta, links, ell, L, psi_ref, r):
+    """r[c] = Psi_c - psi_ref[c]; returns (max_c |r_c|, sum_c |r_c|^2)."""
+    worst = 0.0
+    ss = 0.0
+    for c in range(links.shape[0]):
+        px, py = _link_error(Y, theta, links, ell, L, c)
+        rx = px - psi_ref[c, 0]
+        ry = py - psi_ref[c, 1]
+        r[c, 0] = rx
+        r[c, 1] = ry
+        e = rx * rx + ry * ry
+        ss += e
+        if e > worst:
+            worst = e
+    return math.sqrt(worst), ss
+
+
+@njit(cache=True)
+def _hold_links_newton(Y, theta, links, ell, L, w_th, psi_ref, tol, max_newton, max_cg, starts):
+    """Damped Gauss-Newton projection onto Psi = psi_ref (per link), in the metric of
+    :func:`_project_links_newton`: dq = -M J^T lam with (J M J^T + eps I) lam = Psi - psi_ref, the
+    step halved until sum |Psi - psi_ref|^2 decreases, until max |Psi - psi_ref| <= tol. With
+    psi_ref the link errors of a configuration, the set Psi = psi_ref passes through it and has the
+    same tangent space as Psi = 0 there: a solution exists next to any nearby trial (on a nearly
+    inconsistent loop, Psi = 0 has none, only a least-squares floor), and the projection of a trial
+    step of length h moves the fibres by O(h^2) (solver_hold_stalled_clusters). Returns (newton
+    iterations, cg iterations, final max |Psi - psi_ref|)."""
+    nl = links.shape[0]
+    m = Y.shape[0]
+    r = np.empty((nl, 2))
+    worst, f0 = _links_offset_residual(Y, theta, links, ell, L, psi_ref, r)
+    pk = np.empty((nl, 2))
+    pm = np.empty((nl, 2))
+    P = np.empty((nl, 3))
+    lam = np.empty((nl, 2))
+    vY = np.zeros((m, 2))
+    vth = np.zeros(m)
+    rt = np.empty((nl, 2))
+    Y0 = Y.copy()
+    th0 = theta.copy()
+    newton = 0
+    cg = 0
+    while worst > tol and newton < max_newton:
+        newton += 1
+        _links_geometry(theta, links, ell, w_th, pk, pm, P)
+        lam[:, :] = 0.0
+        cg += _links_solve(links, ell, pk, pm, P, w_th, r, lam, 0.1 * tol, max_cg, starts, vY, vth, 1e-9)
+        Y0[:, :] = Y
+        th0[:] = theta
+        alpha = 1.0
+        ok = False
+        for _ in range(30):
+            _links_update(links, ell, pk, pm, lam, vY, vth, Y, theta, w_th, -alpha)
+            w1, f1 = _links_offset_residual(Y, theta, links, ell, L, psi_ref, rt)
+            if f1 < f0:
+                ok = True
+                break
+            Y[:, :] = Y0
+            theta[:] = th0
+            alpha *= 0.5
+        if not ok:
+            break  # no decrease along the Newton direction: give up (the caller checks the error)
+        worst, f0 = w1, f1
+        r[:, :] = rt
+    return newton, cg, worst
+
+
+def hold_links_newton_reference(Y, theta, pairs, ell, L, w_th, psi_ref, tol, max_newton):
+    """Dense twin of :func:`_hold_links_newton`: dq = -M J^T lam, (J M J^T + 1e-9 I) lam = Psi - psi_ref
+    solved directly, step halved (at most 30 times) until sum |Psi - psi_ref|^2 decreases, repeated
+    until max |Psi - psi_ref| <= tol or max_newton iterations. Returns (Y, theta, iterations, final
+    max |Psi - psi_ref|)."""
+    Y = np.array(Y, float)
+    theta = np.array(theta, float)
+    m = len(theta)
+    Mw = np.concatenate([np.ones(2 * m), np.full(m, w_th)])
+    ref = np.asarray(psi_ref, float).reshape(-1, 2)
+    r = links_residual_reference(Y, theta, pairs, ell, L) - ref
+    it = 0
+    while np.hypot(r[:, 0], r[:, 1]).max(initial=0.0) > tol and it < max_newton:
+        it += 1
+        J = links_jacobian_reference(theta, pairs, ell, m)
+        A = J @ (Mw[:, None] * J.T) + 1e-9 * np.eye(len(J))
+        dq = -Mw * (J.T @ np.linalg.solve(A, r.ravel()))
+        f0 = float(np.sum(r**2))
+        alpha = 1.0
+        for _ in range(30):
+            Yt = Y + alpha * dq[:2 * m].reshape(m, 2)
+            tht = theta + alpha * dq[2 * m:]
+            rt = links_residual_reference(Yt, tht, pairs, ell, L) - ref
+            if float(np.sum(rt**2)) < f0:
+                Y, theta, r = Yt, tht, rt
+                break
+            alpha *= 0.5
+        else:
+            break
+    return Y, theta, it, float(np.hypot(r[:, 0], r[:, 1]).max(initial=0.0))
+
+
+@njit(cache=True)
 def _links_prepare(theta, links, ell, w_th, starts, max_direct, ox, oy):
     """What the tangent projections at one configuration theta share: the link geometry (pk, pm,
     the block-Jacobi P of :func:`_links_geometry`) and the Cholesky factors of J M J^T of every
@@ -984,7 +1084,7 @@ def _project_cluster_group(Y, theta, pairs, ell, L, params: Params, starts, le, 
 
 
 def _project(X, R, Y, theta, pairs, ell, L, params: Params, nl: NeighbourLists, starts, initial: bool = False,
-             per_cluster: bool = False, psi=None, dirs=None, raised=None):
+             per_cluster: bool = False, psi=None, dirs=None, raised=None, psi_ref=None):
     """Project (in place) onto the constraints, to solver_projection_tol_factor times the
     tolerances: links by Gauss-Seidel sweeps, then Newton-PCG if the sweeps stall (redundant
     link loops); cells by Gauss-Seidel sweeps, rebuilding the lists when cells moved too far.
@@ -992,10 +1092,10 @@ def _project(X, R, Y, theta, pairs, ell, L, params: Params, nl: NeighbourLists, 
     (with ``per_cluster``, on the clusters above that only; their Newton projection stops early below
     solver_newton_settle times the trigger once it converges slower than halving sum |Psi|^2,
     :func:`_project_links_newton`). ``raised`` (bool per cluster, with ``per_cluster``): the clusters
-    whose trigger is raised to the acceptance bound solver_link_accept_factor * link_tol * L_f
-    (their settle level with it); a cluster whose Newton projection ends above its settle level (a
-    nearly inconsistent loop whose least-squares floor lies there) is marked in it, in place
-    (solver_raise_stalled_trigger, model version 9). With ``psi`` ((n_links, 2)), also
+    held at their link errors ``psi_ref`` ((n_links, 2)), projected onto Psi = psi_ref at every trial
+    (:func:`_hold_links_newton`); a cluster whose Newton projection ends above its settle level (a
+    nearly inconsistent loop whose least-squares floor lies there) is marked in it, in place, and
+    the caller sets its psi_ref (solver_hold_stalled_clusters, model version 10). With ``psi`` ((n_links, 2)), also
     psi[c] = Psi_c of the returned configuration (the link errors that decide whether to project
     are those values when no link is projected: one pass over the links instead of two); ``dirs``
     (cos theta, sin theta of the input) spare that pass its trigonometry.
@@ -1026,24 +1126,27 @@ def _project(X, R, Y, theta, pairs, ell, L, params: Params, nl: NeighbourLists, 
             work, le, moved = _project_cluster_group(Y, theta, pairs, ell, L, params, starts, le, trigger,
                                                      settle * trigger, raised)
         else:
-            # two groups, each with its own trigger: Gauss-Seidel goes cluster by cluster, Newton takes
-            # the clusters of a group together (as the ungrouped projection takes them all)
-            wide = params.solver_link_accept_factor * params.link_tol * params.L_f
+            # the clusters held at their link errors psi_ref: projected back onto Psi = psi_ref at every
+            # trial (a trial that did not move them costs one pass over their links); the others as
+            # without marks
+            held = raised.copy()
+            free = np.flatnonzero(~held)
+            idx, sub = _cluster_links(starts, ~held)
             le = 0.0
-            for group, trig, mark in ((~raised, trigger, True), (raised, wide, False)):
-                idx, sub = _cluster_links(starts, group)
-                if not len(idx):
-                    continue
+            if len(idx):
                 pg, eg = pairs[idx], ell[idx]
-                stalled = np.zeros(len(sub) - 1, np.bool_) if mark else None
-                w_, le_g, moved_g = _project_cluster_group(Y, theta, pg, eg, L, params, sub,
-                                                           _link_errors_max(Y, theta, pg, eg, L), trig,
-                                                           settle * trig, stalled)
-                work += w_
-                moved = moved or moved_g
-                le = max(le, le_g)
-                if stalled is not None and stalled.any():
-                    raised[np.flatnonzero(group)[stalled]] = True
+                stalled = np.zeros(len(free), np.bool_)
+                work, le, moved = _project_cluster_group(Y, theta, pg, eg, L, params, sub,
+                                                         _link_errors_max(Y, theta, pg, eg, L), trigger,
+                                                         settle * trigger, stalled)
+                raised[free[stalled]] = True
+            idx, sub = _cluster_links(starts, held)
+            pg, eg = pairs[idx], ell[idx]
+            nn, cg, _ = _hold_links_newton(Y, theta, pg, eg, L, w_th, psi_ref[idx], tol_l,
+                                           params.solver_projection_iter, params.solver_cg_max_iter, sub)
+            work += nn + cg
+            moved = moved or nn > 0
+            le = max(le, _link_errors_max(Y, theta, pg, eg, L))
         # Newton only when Gauss-Seidel stalls above the tolerance (or, for the start, the trigger):
         # on a nearly degenerate link loop it may move the fibres far
         if le > (params.solver_projection_trigger if initial else 1.0) * params.link_tol * params.L_f:

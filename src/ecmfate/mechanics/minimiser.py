@@ -14,6 +14,7 @@ from .constraints import (
     DIRECT_MAX_LINKS,
     NO_DIRS,
     _cluster_link_errors,
+    _cluster_links,
     _link_clusters,
     _links_prepare,
     _links_residual,
@@ -393,7 +394,9 @@ class _Ctx:
     psi_cur_valid: bool = False  # psi_cur already holds Psi of the current iterate (the accepted trial's)
     track_best: bool = True      # _accept keeps a copy of the lowest-W iterate (lbfgs returns its last)
     dirs: tuple | None = None  # (cos theta, sin theta) of the current iterate, when at hand
-    raised: np.ndarray | None = None  # per cluster: is its link trigger raised (solver_raise_stalled_trigger)
+    raised: np.ndarray | None = None  # per cluster: marked by a projection (solver_hold_stalled_clusters)
+    held: np.ndarray | None = None    # per cluster: held at its link errors psi_ref (per link)
+    psi_ref: np.ndarray | None = None
     long_projection: np.ndarray | None = None  # per cluster: did the last trial's projection move it
     fc: np.ndarray | None = None                # further than its step? (fc: the fibres' clusters)
 
@@ -454,9 +457,17 @@ def _try(c: _Ctx, dX, dY, dth, tau, tau_th):
         Ypre, thpre = Yt.copy(), tht.copy()
     # with the merit, the projection also leaves Psi of the trial in c.psi_t
     dirs = directions(tht)  # cos, sin of the trial's angles, shared by the kernels below
+    if c.raised is not None:
+        # clusters marked by an earlier trial's projection are held from now on at the link errors of
+        # the current iterate (c.psi_cur), whether or not that trial was accepted
+        pending = c.raised & ~c.held
+        if pending.any():
+            idx, _ = _cluster_links(c.starts, pending)
+            c.psi_ref[idx] = c.psi_cur[idx]
+            c.held |= pending
     w_, ov_t, le_t, links_moved = _project(Xt, c.R, Yt, tht, c.pairs, c.ell, c.L, p, c.nl, c.starts,
                                            per_cluster=c.per_cluster, psi=c.psi_t if c.merit_mu is not None else None,
-                                           dirs=dirs, raised=c.raised)
+                                           dirs=dirs, raised=c.raised, psi_ref=c.psi_ref)
     if links_moved:
         dirs = directions(tht)
     if c.long_projection is not None:
@@ -661,8 +672,10 @@ def _loop_lbfgs(c: _Ctx) -> None:
         c.psi_cur = np.zeros((len(c.pairs), 2))
         c.psi_t = np.zeros((len(c.pairs), 2))
         c.long_projection = np.zeros(len(c.starts) - 1, np.bool_)
-        if p.solver_raise_stalled_trigger:
+        if p.solver_hold_stalled_clusters:
             c.raised = np.zeros(len(c.starts) - 1, np.bool_)
+            c.held = np.zeros(len(c.starts) - 1, np.bool_)
+            c.psi_ref = np.zeros((len(c.pairs), 2))
         c.fc = fc
     while c.iterations < p.solver_max_iter:
         c.iterations += 1
