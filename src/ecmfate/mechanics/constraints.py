@@ -649,35 +649,9 @@ def _hold_links_newton(Y, theta, links, ell, L, w_th, psi_ref, tol, max_newton, 
 
 
 def hold_links_newton_reference(Y, theta, pairs, ell, L, w_th, psi_ref, tol, max_newton):
-    """Dense twin of :func:`_hold_links_newton`: dq = -M J^T lam, (J M J^T + 1e-9 I) lam = Psi - psi_ref
-    solved directly, step halved (at most 30 times) until sum |Psi - psi_ref|^2 decreases, repeated
-    until max |Psi - psi_ref| <= tol or max_newton iterations. Returns (Y, theta, iterations, final
-    max |Psi - psi_ref|)."""
-    Y = np.array(Y, float)
-    theta = np.array(theta, float)
-    m = len(theta)
-    Mw = np.concatenate([np.ones(2 * m), np.full(m, w_th)])
-    ref = np.asarray(psi_ref, float).reshape(-1, 2)
-    r = links_residual_reference(Y, theta, pairs, ell, L) - ref
-    it = 0
-    while np.hypot(r[:, 0], r[:, 1]).max(initial=0.0) > tol and it < max_newton:
-        it += 1
-        J = links_jacobian_reference(theta, pairs, ell, m)
-        A = J @ (Mw[:, None] * J.T) + 1e-9 * np.eye(len(J))
-        dq = -Mw * (J.T @ np.linalg.solve(A, r.ravel()))
-        f0 = float(np.sum(r**2))
-        alpha = 1.0
-        for _ in range(30):
-            Yt = Y + alpha * dq[:2 * m].reshape(m, 2)
-            tht = theta + alpha * dq[2 * m:]
-            rt = links_residual_reference(Yt, tht, pairs, ell, L) - ref
-            if float(np.sum(rt**2)) < f0:
-                Y, theta, r = Yt, tht, rt
-                break
-            alpha *= 0.5
-        else:
-            break
-    return Y, theta, it, float(np.hypot(r[:, 0], r[:, 1]).max(initial=0.0))
+    """Dense twin of :func:`_hold_links_newton`: :func:`project_links_newton_reference` onto
+    Psi = psi_ref. Returns (Y, theta, iterations, final max |Psi - psi_ref|)."""
+    return project_links_newton_reference(Y, theta, pairs, ell, L, w_th, tol, max_newton, psi_ref=psi_ref)
 
 
 @njit(cache=True)
@@ -881,17 +855,20 @@ def links_jacobian_reference(theta, pairs, ell, m):
     return J
 
 
-def project_links_newton_reference(Y, theta, pairs, ell, L, w_th, tol, max_newton, stall_rtol=0.0, settle_tol=0.0):
+def project_links_newton_reference(Y, theta, pairs, ell, L, w_th, tol, max_newton, stall_rtol=0.0, settle_tol=0.0,
+                                   psi_ref=None):
     """Dense twin of :func:`_project_links_newton`: dq = -M J^T lam, (J M J^T + 1e-9 I) lam = Psi
     solved directly, step halved (at most 30 times) until sum |Psi|^2 decreases, repeated until
     max |Psi| <= tol or max_newton iterations, or an iteration lowers sum |Psi|^2 by less than
-    the fraction stall_rtol, or by less than half with max |Psi| <= settle_tol.
-    Returns (Y, theta, iterations, max |Psi|)."""
+    the fraction stall_rtol, or by less than half with max |Psi| <= settle_tol. With ``psi_ref``
+    ((n_links, 2)), onto Psi = psi_ref instead (Psi - psi_ref in place of Psi throughout).
+    Returns (Y, theta, iterations, max |Psi - psi_ref|)."""
     Y = np.array(Y, float)
     theta = np.array(theta, float)
     m = len(theta)
     Mw = np.concatenate([np.ones(2 * m), np.full(m, w_th)])
-    psi = links_residual_reference(Y, theta, pairs, ell, L)
+    ref = 0.0 if psi_ref is None else np.asarray(psi_ref, float).reshape(-1, 2)
+    psi = links_residual_reference(Y, theta, pairs, ell, L) - ref
     it = 0
     while np.hypot(psi[:, 0], psi[:, 1]).max(initial=0.0) > tol and it < max_newton:
         it += 1
@@ -903,7 +880,7 @@ def project_links_newton_reference(Y, theta, pairs, ell, L, w_th, tol, max_newto
         for _ in range(30):
             Yt = Y + alpha * dq[:2 * m].reshape(m, 2)
             tht = theta + alpha * dq[2 * m:]
-            pt = links_residual_reference(Yt, tht, pairs, ell, L)
+            pt = links_residual_reference(Yt, tht, pairs, ell, L) - ref
             if float(np.sum(pt**2)) < f0:
                 Y, theta, psi = Yt, tht, pt
                 break
