@@ -676,7 +676,16 @@ def test_links_residual_and_newton_match_reference(params):
     ref = M.links_residual_reference(Y0, th0, pairs, ell, L)
     np.testing.assert_allclose(psi, ref, atol=1e-14)
     assert worst == pytest.approx(np.hypot(*ref.T).max(), rel=1e-14)
-    assert M._links_sumsq(Y0, th0, pairs, ell, L) == pytest.approx(np.sum(ref**2), rel=1e-12)
+    # the offset residual Psi - psi_ref (the Gauss-Newton kernel's), and with psi_ref = 0 Psi itself bit for bit
+    r = np.empty_like(psi)
+    w0, ss0 = M._links_offset_residual(Y0, th0, pairs, ell, L, np.zeros_like(psi), r)
+    assert np.array_equal(r, psi) and w0 == worst
+    assert ss0 == pytest.approx(np.sum(ref**2), rel=1e-12)
+    psi_ref = rng.normal(0, 0.01, psi.shape)
+    w1, ss1 = M._links_offset_residual(Y0, th0, pairs, ell, L, psi_ref, r)
+    np.testing.assert_allclose(r, ref - psi_ref, atol=1e-14)
+    assert w1 == pytest.approx(np.hypot(*(ref - psi_ref).T).max(), rel=1e-14)
+    assert ss1 == pytest.approx(np.sum((ref - psi_ref) ** 2), rel=1e-12)
     # the Jacobian of the twin is the derivative of Psi (central differences)
     J = M.links_jacobian_reference(th0, pairs, ell, t.n_fibers)
     q = rng.normal(0, 1, 3 * t.n_fibers)
@@ -718,7 +727,7 @@ def test_newton_stall_exit_on_an_inconsistent_loop():
     projection runs all its Newton iterations at the least-squares floor; with it (the lbfgs
     method's per-cluster projection) it stops within a few, at the same floor. On a consistent
     triangle (0.1, 0.1, 0.15) the exit changes nothing: both reach the tolerance identically."""
-    from ecmfate.mechanics.constraints import NEWTON_STALL_RTOL, _link_clusters, _links_sumsq
+    from ecmfate.mechanics.constraints import NEWTON_STALL_RTOL, _link_clusters, _links_offset_residual
 
     L, w = 10.0, 12.0 / 1.44
     pairs = np.array([[0, 1], [1, 2], [0, 2]])
@@ -733,7 +742,8 @@ def test_newton_stall_exit_on_an_inconsistent_loop():
         for stall in (0.0, NEWTON_STALL_RTOL):
             Y, th = Y0.copy(), th0.copy()
             nn, _, worst = M._project_links_newton(Y, th, pr, el, L, w, 1e-8, 200, 1000, starts, stall)
-            got.append((nn, worst, _links_sumsq(Y, th, pr, el, L), Y, th))
+            sumsq = _links_offset_residual(Y, th, pr, el, L, np.zeros((3, 2)), np.empty((3, 2)))[1]
+            got.append((nn, worst, sumsq, Y, th))
         (n0, w0, f0, Y0_, th0_), (n1, w1, f1, Y1_, th1_) = got
         if consistent:
             assert w0 <= 1e-8 and n0 == n1 and np.array_equal(Y0_, Y1_) and np.array_equal(th0_, th1_)

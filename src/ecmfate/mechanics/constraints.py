@@ -513,74 +513,6 @@ def _links_update(links, ell, pk, pm, lam, vY, vth, Y, theta, w_th, sign):
 
 
 @njit(cache=True)
-def _links_sumsq(Y, theta, links, ell, L):
-    s = 0.0
-    for c in range(links.shape[0]):
-        px, py = _link_error(Y, theta, links, ell, L, c)
-        s += px * px + py * py
-    return s
-
-
-@njit(cache=True)
-def _project_links_newton(Y, theta, links, ell, L, w_th, tol, max_newton, max_cg, starts, stall_rtol=0.0,
-                          settle_tol=0.0):
-    """Damped Gauss-Newton projection onto Psi = 0 in the metric M^-1, M = diag(1, 1, w_th) per
-    fibre: dq = -M J^T lam with (J M J^T + eps I) lam = Psi (cluster-wise PCG to tol/10,
-    eps = 1e-9 for the singular systems of redundant link loops), and the step halved until
-    sum |Psi|^2 decreases; repeated until max |Psi| <= tol. Links must be grouped by cluster
-    (``starts`` from :func:`_link_clusters`). With stall_rtol > 0 it also stops when an
-    iteration lowers sum |Psi|^2 by less than that fraction: an inconsistent linkage (a loop
-    whose attachment points admit no exact solution) has a least-squares floor above tol, which
-    Gauss-Newton reaches in a few iterations and then creeps along for all max_newton of them.
-    With settle_tol > 0 it stops as well once max |Psi| <= settle_tol and an iteration lowers
-    sum |Psi|^2 by less than half: near a regular solution Gauss-Newton converges quadratically;
-    on a nearly inconsistent loop whose floor lies between settle_tol and tol it creeps (a captured
-    flattened loop: 200 iterations, fibres moved by 0.9 L_f and W raised by 25, where the first
-    iteration had reached 4e-5 with a move of 0.014; solver_newton_settle).
-    Returns (newton iterations, cg iterations, final max |Psi|)."""
-    nl = links.shape[0]
-    m = Y.shape[0]
-    psi = np.empty((nl, 2))
-    worst = _links_residual(Y, theta, links, ell, L, psi)
-    pk = np.empty((nl, 2))
-    pm = np.empty((nl, 2))
-    P = np.empty((nl, 3))
-    lam = np.empty((nl, 2))
-    vY = np.zeros((m, 2))
-    vth = np.zeros(m)
-    Y0 = Y.copy()
-    th0 = theta.copy()
-    newton = 0
-    cg = 0
-    while worst > tol and newton < max_newton:
-        newton += 1
-        _links_geometry(theta, links, ell, w_th, pk, pm, P)
-        lam[:, :] = 0.0
-        cg += _links_solve(links, ell, pk, pm, P, w_th, psi, lam, 0.1 * tol, max_cg, starts, vY, vth, 1e-9)
-        f0 = _links_sumsq(Y, theta, links, ell, L)
-        Y0[:, :] = Y
-        th0[:] = theta
-        alpha = 1.0
-        for _ in range(30):
-            _links_update(links, ell, pk, pm, lam, vY, vth, Y, theta, w_th, -alpha)
-            if _links_sumsq(Y, theta, links, ell, L) < f0:
-                break
-            Y[:, :] = Y0
-            theta[:] = th0
-            alpha *= 0.5
-        else:
-            break  # no decrease along the Newton direction: give up (the caller checks the error)
-        worst = _links_residual(Y, theta, links, ell, L, psi)
-        if stall_rtol > 0.0 or settle_tol > 0.0:
-            f1 = _links_sumsq(Y, theta, links, ell, L)
-            if stall_rtol > 0.0 and f1 > (1.0 - stall_rtol) * f0:
-                break  # at the floor of an inconsistent linkage (the caller checks the error)
-            if worst <= settle_tol and f1 > 0.5 * f0:
-                break  # below settle_tol and no longer converging fast: creeping along a floor
-    return newton, cg, worst
-
-
-@njit(cache=True)
 def _links_offset_residual(Y, theta, links, ell, L, psi_ref, r):
     """r[c] = Psi_c - psi_ref[c]; returns (max_c |r_c|, sum_c |r_c|^2)."""
     worst = 0.0
@@ -599,15 +531,14 @@ def _links_offset_residual(Y, theta, links, ell, L, psi_ref, r):
 
 
 @njit(cache=True)
-def _hold_links_newton(Y, theta, links, ell, L, w_th, psi_ref, tol, max_newton, max_cg, starts):
-    """Damped Gauss-Newton projection onto Psi = psi_ref (per link), in the metric of
-    :func:`_project_links_newton`: dq = -M J^T lam with (J M J^T + eps I) lam = Psi - psi_ref, the
-    step halved until sum |Psi - psi_ref|^2 decreases, until max |Psi - psi_ref| <= tol. With
-    psi_ref the link errors of a configuration, the set Psi = psi_ref passes through it and has the
-    same tangent space as Psi = 0 there: a solution exists next to any nearby trial (on a nearly
-    inconsistent loop, Psi = 0 has none, only a least-squares floor), and the projection of a trial
-    step of length h moves the fibres by O(h^2) (solver_hold_stalled_clusters). Returns (newton
-    iterations, cg iterations, final max |Psi - psi_ref|)."""
+def _links_newton(Y, theta, links, ell, L, w_th, psi_ref, tol, max_newton, max_cg, starts, stall_rtol, settle_tol):
+    """Damped Gauss-Newton projection onto Psi = psi_ref (per link) in the metric M^-1,
+    M = diag(1, 1, w_th) per fibre: dq = -M J^T lam with (J M J^T + eps I) lam = Psi - psi_ref
+    (cluster-wise PCG to tol/10, eps = 1e-9 for the singular systems of redundant link loops), and
+    the step halved until sum |Psi - psi_ref|^2 decreases; repeated until max |Psi - psi_ref| <= tol.
+    The loop of :func:`_project_links_newton` (psi_ref = 0, where r = Psi - 0 is Psi bit for bit)
+    and of :func:`_hold_links_newton`; stall_rtol and settle_tol as described there.
+    Returns (newton iterations, cg iterations, final max |Psi - psi_ref|)."""
     nl = links.shape[0]
     m = Y.shape[0]
     r = np.empty((nl, 2))
@@ -643,9 +574,43 @@ def _hold_links_newton(Y, theta, links, ell, L, w_th, psi_ref, tol, max_newton, 
             alpha *= 0.5
         if not ok:
             break  # no decrease along the Newton direction: give up (the caller checks the error)
-        worst, f0 = w1, f1
+        worst = w1
         r[:, :] = rt
+        if stall_rtol > 0.0 and f1 > (1.0 - stall_rtol) * f0:
+            break  # at the floor of an inconsistent linkage (the caller checks the error)
+        if settle_tol > 0.0 and worst <= settle_tol and f1 > 0.5 * f0:
+            break  # below settle_tol and no longer converging fast: creeping along a floor
+        f0 = f1
     return newton, cg, worst
+
+
+@njit(cache=True)
+def _project_links_newton(Y, theta, links, ell, L, w_th, tol, max_newton, max_cg, starts, stall_rtol=0.0,
+                          settle_tol=0.0):
+    """Damped Gauss-Newton projection onto Psi = 0 (:func:`_links_newton` with psi_ref = 0). Links
+    must be grouped by cluster (``starts`` from :func:`_link_clusters`). With stall_rtol > 0 it
+    also stops when an iteration lowers sum |Psi|^2 by less than that fraction: an inconsistent
+    linkage (a loop whose attachment points admit no exact solution) has a least-squares floor
+    above tol, which Gauss-Newton reaches in a few iterations and then creeps along for all
+    max_newton of them. With settle_tol > 0 it stops as well once max |Psi| <= settle_tol and an
+    iteration lowers sum |Psi|^2 by less than half: near a regular solution Gauss-Newton converges
+    quadratically; on a nearly inconsistent loop whose floor lies between settle_tol and tol it
+    creeps (a captured flattened loop: 200 iterations, fibres moved by 0.9 L_f and W raised by 25,
+    where the first iteration had reached 4e-5 with a move of 0.014; solver_newton_settle).
+    Returns (newton iterations, cg iterations, final max |Psi|)."""
+    return _links_newton(Y, theta, links, ell, L, w_th, np.zeros((links.shape[0], 2)), tol, max_newton, max_cg,
+                         starts, stall_rtol, settle_tol)
+
+
+@njit(cache=True)
+def _hold_links_newton(Y, theta, links, ell, L, w_th, psi_ref, tol, max_newton, max_cg, starts):
+    """Damped Gauss-Newton projection onto Psi = psi_ref (per link; :func:`_links_newton`). With
+    psi_ref the link errors of a configuration, the set Psi = psi_ref passes through it and has the
+    same tangent space as Psi = 0 there: a solution exists next to any nearby trial (on a nearly
+    inconsistent loop, Psi = 0 has none, only a least-squares floor), and the projection of a trial
+    step of length h moves the fibres by O(h^2) (solver_hold_stalled_clusters). Returns (newton
+    iterations, cg iterations, final max |Psi - psi_ref|)."""
+    return _links_newton(Y, theta, links, ell, L, w_th, psi_ref, tol, max_newton, max_cg, starts, 0.0, 0.0)
 
 
 def hold_links_newton_reference(Y, theta, pairs, ell, L, w_th, psi_ref, tol, max_newton):
@@ -834,7 +799,7 @@ def tangent_projection_reference(theta, pairs, ell, w_th, gY, gth):
 
 
 def links_residual_reference(Y, theta, pairs, ell, L):
-    """NumPy twin of :func:`_links_residual` / :func:`_links_sumsq`: Psi_c = Y_k - Y_m (minimal image)
+    """NumPy twin of :func:`_links_residual` / :func:`_links_offset_residual`: Psi_c = Y_k - Y_m (minimal image)
     + ell_km omega_k - ell_mk omega_m for every link c = (k, m). Returns Psi (nl, 2)."""
     pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
     k, f = pairs[:, 0], pairs[:, 1]
