@@ -13,7 +13,16 @@ Options added since (model versions 3-6) leave the random streams and this metho
 their defaults (``solver_projection_guard``, on by default since version 8, is set off: version 2
 had none); with version 5's random-stream key (its two options not yet in
 ``Params.ADDED_OPTIONS``) 86 of the 98 arrays differ. The recorded ``relax_residual`` may differ in
-the last bit: since model version 6 its norms are summed by index-order loops, not np.sum."""
+the last bit: since model version 6 its norms are summed by index-order loops, not np.sum.
+
+Bit for bit holds on one machine, not across machines: this chaotic protocol amplifies last-bit
+differences of the platform (on an AMD EPYC with AVX2 and no AVX-512, c4328c0 itself writes a file
+whose energy first differs from the stored one at the fifth step, by 1e-7, and 76 of the 98 arrays
+differ). So each platform seen gets its own file, written at c4328c0 there as above (then renamed),
+and the run must equal one of them in every array: ``projected_gradient_v2_protocol.npz`` (the
+machine of a704857) and ``projected_gradient_v2_protocol_avx2.npz`` (AMD EPYC, AVX2, 2026-12-22;
+HEAD equalled it in all 98 arrays there). A platform that matches neither fails and names its
+differences from each: write its file at c4328c0 to add it."""
 
 from pathlib import Path
 
@@ -23,6 +32,8 @@ from ecmfate import protocols
 from ecmfate.params import Params
 
 DATA = Path(__file__).parent / "data" / "projected_gradient_v2_protocol.npz"
+#: the version 2 protocol as written at c4328c0 on each platform seen (see the module docstring)
+REFERENCES = sorted(DATA.parent.glob("projected_gradient_v2_protocol*.npz"))
 
 
 def reference_params() -> Params:
@@ -54,14 +65,32 @@ def write_reference(path: Path = DATA) -> None:
     np.savez_compressed(path, **reference_protocol())
 
 
-def test_projected_gradient_reproduces_model_version_2_bit_for_bit():
-    ref = np.load(DATA)
-    now = reference_protocol()
-    assert sorted(now) == sorted(ref.files)
+def _differences(now: dict, ref) -> list[str]:
+    """The arrays of ``now`` that differ from the reference file ``ref`` (relax_residual to 1e-15)."""
+    bad = sorted(set(now) ^ set(ref.files))
     for k in ref.files:
+        if k not in now:
+            continue
         a, b = now[k], ref[k]
-        assert a.shape == b.shape, k
-        if k.endswith("/relax_residual"):
-            np.testing.assert_allclose(a, b, rtol=0, atol=1e-15, err_msg=k)
-        else:
-            assert np.array_equal(a, b, equal_nan=True), k
+        if a.shape != b.shape:
+            bad.append(k)
+        elif k.endswith("/relax_residual"):
+            if not np.allclose(a, b, rtol=0, atol=1e-15, equal_nan=True):
+                bad.append(k)
+        elif not np.array_equal(a, b, equal_nan=True):
+            bad.append(k)
+    return bad
+
+
+def test_projected_gradient_reproduces_model_version_2_bit_for_bit():
+    assert DATA in REFERENCES and len(REFERENCES) >= 2
+    now = reference_protocol()
+    diffs = {}
+    for path in REFERENCES:
+        ref = np.load(path)
+        assert len(ref.files) == 98, path.name
+        diffs[path.name] = _differences(now, ref)
+        if not diffs[path.name]:
+            return  # equal to version 2's output on this platform in every array
+    raise AssertionError("equal to no recorded version 2 protocol: "
+                         + "; ".join(f"{n}: {len(d)} arrays differ, first {d[:3]}" for n, d in diffs.items()))
