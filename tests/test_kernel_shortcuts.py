@@ -1,8 +1,8 @@
 """Shortcuts in the mechanics kernels that must leave every number unchanged, bit for bit
 (2026-12-17, no new model version): the minimal image skipped for short differences, the
-support-ellipse prefilter of the energy kernel, the energy of the input computed on demand, the
-directions shared by the kernels, and the link errors
-that the projection passes on to the merit."""
+support-ellipse prefilter of the energy kernel, its terms evaluated in blocks without branches
+(2026-12-22), the energy of the input computed on demand, the directions shared by the kernels,
+and the link errors that the projection passes on to the merit."""
 
 import math
 
@@ -12,7 +12,15 @@ from conftest import random_tissue
 
 from ecmfate import mechanics as M
 from ecmfate.mechanics.constraints import _link_clusters, _links_residual, _project
-from ecmfate.mechanics.energy import ELLIPSE_MARGIN, _outside_support, _term
+from ecmfate.mechanics.energy import (
+    ELLIPSE_MARGIN,
+    TERM_BLOCK,
+    _energy_grad_kernel,
+    _factors,
+    _outside_support,
+    _term,
+    directions,
+)
 from ecmfate.mechanics.neighbour_lists import update_neighbour_lists
 from ecmfate.mechanics.periodic import image, image_scaled
 from ecmfate.params import Params
@@ -65,6 +73,146 @@ def test_support_prefilter_rejects_only_terms_that_are_zero():
                 outside += 1
                 rejected_outside += _outside_support(rx, ry, ox, oy, a2, b2)
     assert rejected_outside == outside > 1000
+
+
+def _term_branching(rx, ry, ox, oy, half, g, s, delta):
+    """The elementary term as the kernel computed it until 2026-12-22 (early exits, branches), in
+    Python floats (IEEE doubles, the same operations: the same bits as compiled code)."""
+    ex, ey = half * ox, half * oy
+    px, py, qx, qy = rx + ex, ry + ey, rx - ex, ry - ey
+    npl = math.sqrt(px * px + py * py)
+    nmi = math.sqrt(qx * qx + qy * qy)
+    x = g - (npl + nmi)
+    if x < -delta or (delta == 0.0 and x < 0.0):
+        return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    w = s * x if x > 0.0 else 0.0
+    if x < delta:
+        wd = s * (x + delta) * (x + delta) / (4.0 * delta)
+        c = s * (x + delta) / (2.0 * delta)
+    else:
+        wd, c = s * x, s
+    ip = 1.0 / npl if npl > 0.0 else 0.0
+    im = 1.0 / nmi if nmi > 0.0 else 0.0
+    upx, upy, umx, umy = px * ip, py * ip, qx * im, qy * im
+    vt = half * ((upy - umy) * ox - (upx - umx) * oy)
+    return w, wd, c, upx + umx, upy + umy, vt
+
+
+def _bits(values):
+    return np.asarray(values, np.float64).view(np.int64)
+
+
+def test_select_form_of_the_elementary_term_equals_the_branching_form_bit_for_bit():
+    """Points across the support boundary and the smoothing band, on the fibre's axis, at its tips
+    (|r -+ L_f/2 omega| = 0) and exactly at x = 0 and x = +-delta: every returned number equal."""
+    rng = np.random.default_rng(11)
+    half = 0.6
+    cases = []
+    for g, delta in [(2 * math.sqrt(half**2 + 0.3**2), 0.02), (2 * math.sqrt(half**2 + 0.9**2), 0.0),
+                     (2 * math.sqrt(half**2 + 0.2**2), 0.1)]:
+        for _ in range(4000):
+            th = rng.uniform(-math.pi, math.pi)
+            ox, oy = math.cos(th), math.sin(th)
+            rx, ry = rng.uniform(-1.5, 1.5, 2)
+            cases.append((rx, ry, ox, oy, g, delta))
+        ox, oy = math.cos(0.3), math.sin(0.3)
+        cases += [(half * ox, half * oy, ox, oy, g, delta), (-half * ox, -half * oy, ox, oy, g, delta),
+                  (0.0, 0.0, ox, oy, g, delta)]
+        for target in (0.0, delta, -delta):  # x = g - d at 0 and +-delta (up to the last bits): on
+            d = g - target                      # the minor axis r = b omega_perp, d = 2 sqrt(half^2 + b^2)
+            if d <= 2 * half:
+                continue
+            b = math.sqrt(d * d / 4 - half * half)
+            for bb in (b, np.nextafter(b, 0), np.nextafter(b, 1)):
+                cases.append((-bb * oy, bb * ox, ox, oy, g, delta))
+    kinds = set()
+    for rx, ry, ox, oy, g, delta in cases:
+        s = 3.0 / g
+        got = _term(rx, ry, ox, oy, half, g, s, delta)
+        want = _term_branching(rx, ry, ox, oy, half, g, s, delta)
+        assert np.array_equal(_bits(got), _bits(want)), (rx, ry, ox, oy, g, delta, got, want)
+        kinds.add("outside" if want[2] == 0.0 else "inside" if want[2] == s else "band")
+    assert kinds == {"outside", "band", "inside"}
+
+
+def _kernel_per_pair(X, R, Y, theta, Wk, cf, ff, ff_on, links, L, L_f, d0, W_ff, c1, ff_factor, al_factor,
+                     delta):
+    """The energy kernel as it was until 2026-12-22: every term evaluated where its pair is met, in
+    Python floats (the same operations, so the same bits)."""
+    from ecmfate.mechanics.periodic import image_scaled
+
+    half, invL = 0.5 * L_f, 1.0 / L
+    gX, gY, gth = np.zeros_like(X), np.zeros_like(Y), np.zeros_like(theta)
+    ox, oy = np.cos(theta), np.sin(theta)
+    e = [0.0, 0.0, 0.0]
+    e_sm, n_in = 0.0, 0
+
+    def add(part, w, wd, c, ux, uy, vt, gP, a, b):
+        nonlocal e_sm, n_in
+        e[part] += w
+        e_sm += wd
+        n_in += 1
+        gP[a, 0] -= c * ux
+        gP[a, 1] -= c * uy
+        gY[b, 0] += c * ux
+        gY[b, 1] += c * uy
+        gth[b] -= c * vt
+
+    for i, k in cf:
+        de = d0 + R[i]
+        g = 2.0 * math.sqrt(half * half + de * de)
+        a2 = 0.25 * (g + delta) * (g + delta)
+        rx, ry = image_scaled(X[i, 0] - Y[k, 0], L, invL), image_scaled(X[i, 1] - Y[k, 1], L, invL)
+        if rx * rx + ry * ry > a2 or _outside_support(rx, ry, ox[k], oy[k], a2, a2 - half * half):
+            continue
+        t = _term_branching(rx, ry, ox[k], oy[k], half, g, Wk[k] / g, delta)
+        if t[2] != 0.0:
+            add(0, *t, gX, i, k)
+    g = 2.0 * math.sqrt(half * half + 4.0 * d0 * d0)
+    a2 = 0.25 * (g + delta) * (g + delta)
+    b2 = a2 - half * half
+    s = ff_factor * W_ff / g
+    for p, (k, f) in enumerate(ff):
+        rx, ry = image_scaled(Y[k, 0] - Y[f, 0], L, invL), image_scaled(Y[k, 1] - Y[f, 1], L, invL)
+        if not ff_on[p] or rx * rx + ry * ry > a2:
+            continue
+        for sign, a, b in ((1.0, k, f), (-1.0, f, k)):
+            if _outside_support(rx, ry, ox[b], oy[b], a2, b2):
+                continue
+            t = _term_branching(sign * rx, sign * ry, ox[b], oy[b], half, g, s, delta)
+            if t[2] != 0.0:
+                add(1, *t, gY, a, b)
+    ca = al_factor * c1
+    for k, mm in links:
+        sn = math.sin(theta[k] - theta[mm])
+        e[2] += ca * sn * sn
+        gd = ca * math.sin(2.0 * (theta[k] - theta[mm]))
+        gth[k] += gd
+        gth[mm] -= gd
+    return np.array([e[0], e[1], e[2], n_in, e_sm + e[2]]), gX, gY, gth
+
+
+@pytest.mark.parametrize("variant", [{}, {"pair_count": "ordered", "repel_linked": False}])
+@pytest.mark.parametrize("smoothing", [0.0, 0.02])
+def test_blocked_energy_kernel_equals_the_per_pair_loop_bit_for_bit(variant, smoothing):
+    """A paper-size random tissue (thousands of candidate terms: many blocks of TERM_BLOCK, both
+    pair loops ending inside a block) and a small one: the energies, the count and every gradient
+    component of the blocked kernel equal those of the per-pair loop, bit for bit."""
+    for p, n_cells in ((Params(**variant), 160), (Params(domain_area=144.0, n_fibers=177, N_omega=169, **variant),
+                                                 10)):
+        t = random_tissue(p, seed=3, n_cells=n_cells)
+        nl = update_neighbour_lists(None, t, p)
+        ff_on = nl.fibre_fibre_active(t.pairs, p.repel_linked)
+        ff_factor, al_factor = _factors(p)
+        args = (t.X, t.R, t.Y, t.theta)
+        tail = (t.W_cell, nl.cell_fibre, nl.fibre_fibre, ff_on, t.pairs, t.box_length, p.L_f, p.d0, p.W_ff,
+                p.c1, ff_factor, al_factor, smoothing)
+        want = _kernel_per_pair(*args, *tail)
+        got = (np.zeros(5), np.zeros_like(t.X), np.zeros_like(t.Y), np.zeros_like(t.theta))
+        _energy_grad_kernel(*args, *directions(t.theta), *tail, True, got[1], got[2], got[3], got[0])
+        assert want[0][3] > (4 * TERM_BLOCK if n_cells > 100 else 50)  # terms in support
+        for a, b in zip(got, want):
+            assert np.array_equal(_bits(a), _bits(b))
 
 
 def _linked(seed=1):

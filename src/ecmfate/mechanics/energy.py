@@ -20,7 +20,7 @@ from .periodic import image_scaled
 from .strength import cell_fiber_strength, cell_fiber_strength_reference
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _term(rx, ry, ox, oy, half, g, s, delta):
     """One elementary potential W(X, Y, theta, d0, W~) (paper eq. Wrep) with r = X - Y,
     omega = (ox, oy), g = g(d0), s = W~/g. Returns (W, W_delta, c, ux, uy, vt): W the paper's
@@ -31,7 +31,12 @@ def _term(rx, ry, ox, oy, half, g, s, delta):
     W_delta = s h_delta(g - d), h_delta the Huber rounding of the positive part:
     h(x) = 0 for x <= -delta, (x + delta)^2 / (4 delta) for |x| < delta, x for x >= delta.
     It equals W except within delta of the support boundary, where 0 <= W_delta - W <= s delta/4;
-    delta = 0 gives W and its (one-sided, d <= g) gradient."""
+    delta = 0 gives W and its (one-sided, d <= g) gradient.
+
+    Written without early exits (every branch a select, divisions in NumPy's error model, whose
+    quotients are the same; a quotient that would have raised is never selected), so that the
+    loop of :func:`_terms_block` over many terms compiles to SIMD code; each returned number is
+    the same, bit for bit, as the branching form's (tests/test_kernel_shortcuts.py)."""
     ex = half * ox
     ey = half * oy
     px = rx + ex
@@ -41,15 +46,11 @@ def _term(rx, ry, ox, oy, half, g, s, delta):
     npl = math.sqrt(px * px + py * py)
     nmi = math.sqrt(qx * qx + qy * qy)
     x = g - (npl + nmi)
-    if x < -delta or (delta == 0.0 and x < 0.0):
-        return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    outside = x < -delta or (delta == 0.0 and x < 0.0)
+    band = x < delta
     w = s * x if x > 0.0 else 0.0
-    if x < delta:
-        wd = s * (x + delta) * (x + delta) / (4.0 * delta)
-        c = s * (x + delta) / (2.0 * delta)
-    else:
-        wd = s * x
-        c = s
+    wd = s * (x + delta) * (x + delta) / (4.0 * delta) if band else s * x
+    c = s * (x + delta) / (2.0 * delta) if band else s
     ip = 1.0 / npl if npl > 0.0 else 0.0
     im = 1.0 / nmi if nmi > 0.0 else 0.0
     upx = px * ip
@@ -57,7 +58,45 @@ def _term(rx, ry, ox, oy, half, g, s, delta):
     umx = qx * im
     umy = qy * im
     vt = half * ((upy - umy) * ox - (upx - umx) * oy)
+    if outside:
+        return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
     return w, wd, c, upx + umx, upy + umy, vt
+
+
+#: candidate terms per block of the energy kernel (:func:`_energy_grad_kernel`)
+TERM_BLOCK = 256
+
+
+@njit(cache=True, error_model="numpy")
+def _terms_block(nb, rx, ry, ox, oy, g, sw, half, delta, w, wd, c, ux, uy, vt):
+    """:func:`_term` of the first ``nb`` candidates of a block (r = (rx, ry), omega = (ox, oy),
+    g, s = sw / g per candidate) into w, wd, c, ux, uy, vt: a loop without branches or scatter,
+    which the compiler vectorises (4 terms per instruction with AVX2)."""
+    for j in range(nb):
+        w[j], wd[j], c[j], ux[j], uy[j], vt[j] = _term(rx[j], ry[j], ox[j], oy[j], half, g[j], sw[j] / g[j], delta)
+
+
+@njit(cache=True)
+def _accumulate_block(nb, w, wd, c, ux, uy, vt, ia, ib, gP, gY, gth, want_grad, e, e_sm, n_in):
+    """Add the block's terms inside their support (c != 0), in block order, to the energies
+    e (W) and e_sm (W_delta), the count n_in and, when want_grad, the gradient: the point ia[j]
+    (a row of gP: gX for cells, gY for fibre centres) and the fibre ib[j]. Returns (e, e_sm, n_in)."""
+    for j in range(nb):
+        cj = c[j]
+        if cj == 0.0:
+            continue
+        e += w[j]
+        e_sm += wd[j]
+        n_in += 1
+        if want_grad:
+            a = ia[j]
+            b = ib[j]
+            gP[a, 0] -= cj * ux[j]
+            gP[a, 1] -= cj * uy[j]
+            gY[b, 0] += cj * ux[j]
+            gY[b, 1] += cj * uy[j]
+            gth[b] -= cj * vt[j]
+    return e, e_sm, n_in
 
 
 #: relative margin of :func:`_outside_support`: a point it rejects has d - (g + delta) of at least
@@ -97,7 +136,7 @@ def directions(theta):
     return ox, oy
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _energy_grad_kernel(X, R, Y, theta, ox, oy, Wk, cf, ff, ff_on, links, L, L_f, d0, W_ff, c1,
                         ff_factor, al_factor, delta, want_grad, gX, gY, gth, out):
     """Serial loops over the candidate pairs (fixed order: bit-identical for any thread count).
@@ -105,10 +144,20 @@ def _energy_grad_kernel(X, R, Y, theta, ox, oy, Wk, cf, ff, ff_on, links, L, L_f
     out[0], out[1], out[2]: cell-fibre, fibre-fibre and alignment parts of W; out[3]: number of
     elementary terms inside their support; out[4]: the smoothed total W_delta (= W for delta = 0).
     When want_grad, grad W_delta is accumulated into gX, gY, gth (zeroed by the caller). ox, oy:
-    cos theta, sin theta (:func:`_directions`)."""
+    cos theta, sin theta (:func:`_directions`).
+
+    The pairs are taken in blocks of TERM_BLOCK candidate terms: a first loop gathers the
+    difference vectors of the pairs that pass the two prefilters (the circle |r| <= (g + delta)/2
+    and :func:`_outside_support`), a second evaluates their terms (:func:`_terms_block`, SIMD),
+    a third adds them up in the order of the pairs (:func:`_accumulate_block`). Each sum receives
+    the same terms in the same order as in a loop that evaluates every term where it finds it, so
+    the numbers are the same bit for bit (tests/test_kernel_shortcuts.py); the kernel is about
+    15-20 % faster (2026-12-22, no new model version). Fibre positions and directions are read
+    from one table F = (Y, cos theta, sin theta) per fibre (one cache line per random access)."""
     half = 0.5 * L_f
     invL = 1.0 / L
     n = X.shape[0]
+    m = Y.shape[0]
     gc = np.empty(n)
     a2c = np.empty(n)  # the squared semi-axes of each cell's (smoothed) support ellipse
     b2c = np.empty(n)
@@ -120,77 +169,101 @@ def _energy_grad_kernel(X, R, Y, theta, ox, oy, Wk, cf, ff, ff_on, links, L, L_f
     g_ff = 2.0 * math.sqrt(half * half + 4.0 * d0 * d0)
     a2_ff = 0.25 * (g_ff + delta) * (g_ff + delta)
     b2_ff = a2_ff - half * half
-    s_ff = ff_factor * W_ff / g_ff
+    sw_ff = ff_factor * W_ff  # s = sw / g: the strength over g of every fibre-fibre term
+    F = np.empty((m, 4))
+    for k in range(m):
+        F[k, 0] = Y[k, 0]
+        F[k, 1] = Y[k, 1]
+        F[k, 2] = ox[k]
+        F[k, 3] = oy[k]
+    B = TERM_BLOCK
+    brx = np.empty(B)  # a block: r, omega, g, sw of each candidate term, its point and fibre
+    bry = np.empty(B)
+    box = np.empty(B)
+    boy = np.empty(B)
+    bg = np.empty(B)
+    bsw = np.empty(B)
+    ia = np.empty(B, np.int64)
+    ib = np.empty(B, np.int64)
+    w = np.empty(B)  # the block's terms (:func:`_term`)
+    wd = np.empty(B)
+    c = np.empty(B)
+    ux = np.empty(B)
+    uy = np.empty(B)
+    vt = np.empty(B)
     e_cf = 0.0
     e_ff = 0.0
     e_al = 0.0
     e_sm = 0.0
     n_in = 0
     # ---- cell-fibre: W(X_i, Y_k, theta_k, d0 + R_i, W~_k)
-    for p in range(cf.shape[0]):
-        i = cf[p, 0]
-        k = cf[p, 1]
-        rx = X[i, 0] - Y[k, 0]
-        ry = X[i, 1] - Y[k, 1]
-        rx = image_scaled(rx, L, invL)
-        ry = image_scaled(ry, L, invL)
-        g = gc[i]
-        if rx * rx + ry * ry > a2c[i]:  # support within |r| <= (g + delta)/2
-            continue
-        if _outside_support(rx, ry, ox[k], oy[k], a2c[i], b2c[i]):
-            continue
-        w, wd, c, ux, uy, vt = _term(rx, ry, ox[k], oy[k], half, g, Wk[k] / g, delta)
-        if c == 0.0:
-            continue
-        e_cf += w
-        e_sm += wd
-        n_in += 1
-        if want_grad:
-            gX[i, 0] -= c * ux
-            gX[i, 1] -= c * uy
-            gY[k, 0] += c * ux
-            gY[k, 1] += c * uy
-            gth[k] -= c * vt
+    p = 0
+    while p < cf.shape[0]:
+        nb = 0
+        while p < cf.shape[0] and nb < B:
+            i = cf[p, 0]
+            k = cf[p, 1]
+            p += 1
+            rx = image_scaled(X[i, 0] - F[k, 0], L, invL)
+            ry = image_scaled(X[i, 1] - F[k, 1], L, invL)
+            if rx * rx + ry * ry > a2c[i]:  # support within |r| <= (g + delta)/2
+                continue
+            oxk = F[k, 2]
+            oyk = F[k, 3]
+            if _outside_support(rx, ry, oxk, oyk, a2c[i], b2c[i]):
+                continue
+            brx[nb] = rx
+            bry[nb] = ry
+            box[nb] = oxk
+            boy[nb] = oyk
+            bg[nb] = gc[i]
+            bsw[nb] = Wk[k]
+            ia[nb] = i
+            ib[nb] = k
+            nb += 1
+        _terms_block(nb, brx, bry, box, boy, bg, bsw, half, delta, w, wd, c, ux, uy, vt)
+        e_cf, e_sm, n_in = _accumulate_block(nb, w, wd, c, ux, uy, vt, ia, ib, gX, gY, gth, want_grad,
+                                             e_cf, e_sm, n_in)
     # ---- fibre-fibre: W(Y_k; fibre f) + W(Y_f; fibre k), reach 2 d0, strength W~
-    for p in range(ff.shape[0]):
-        if ff_on[p] == 0:
-            continue
-        k = ff[p, 0]
-        f = ff[p, 1]
-        rx = Y[k, 0] - Y[f, 0]
-        ry = Y[k, 1] - Y[f, 1]
-        rx = image_scaled(rx, L, invL)
-        ry = image_scaled(ry, L, invL)
-        if rx * rx + ry * ry > a2_ff:
-            continue
-        # term A: point Y_k, fibre f (r = Y_k - Y_f)
-        c = 0.0
-        if not _outside_support(rx, ry, ox[f], oy[f], a2_ff, b2_ff):
-            w, wd, c, ux, uy, vt = _term(rx, ry, ox[f], oy[f], half, g_ff, s_ff, delta)
-        if c != 0.0:
-            e_ff += w
-            e_sm += wd
-            n_in += 1
-            if want_grad:
-                gY[k, 0] -= c * ux
-                gY[k, 1] -= c * uy
-                gY[f, 0] += c * ux
-                gY[f, 1] += c * uy
-                gth[f] -= c * vt
-        # term B: point Y_f, fibre k (r = Y_f - Y_k)
-        c = 0.0
-        if not _outside_support(rx, ry, ox[k], oy[k], a2_ff, b2_ff):
-            w, wd, c, ux, uy, vt = _term(-rx, -ry, ox[k], oy[k], half, g_ff, s_ff, delta)
-        if c != 0.0:
-            e_ff += w
-            e_sm += wd
-            n_in += 1
-            if want_grad:
-                gY[f, 0] -= c * ux
-                gY[f, 1] -= c * uy
-                gY[k, 0] += c * ux
-                gY[k, 1] += c * uy
-                gth[k] -= c * vt
+    bg[:] = g_ff
+    bsw[:] = sw_ff
+    p = 0
+    while p < ff.shape[0]:
+        nb = 0
+        while p < ff.shape[0] and nb < B - 1:  # room for both terms of a pair
+            if ff_on[p] == 0:
+                p += 1
+                continue
+            k = ff[p, 0]
+            f = ff[p, 1]
+            p += 1
+            rx = image_scaled(F[k, 0] - F[f, 0], L, invL)
+            ry = image_scaled(F[k, 1] - F[f, 1], L, invL)
+            if rx * rx + ry * ry > a2_ff:
+                continue
+            oxf = F[f, 2]
+            oyf = F[f, 3]
+            oxk = F[k, 2]
+            oyk = F[k, 3]
+            if not _outside_support(rx, ry, oxf, oyf, a2_ff, b2_ff):  # term A: point Y_k, fibre f
+                brx[nb] = rx
+                bry[nb] = ry
+                box[nb] = oxf
+                boy[nb] = oyf
+                ia[nb] = k
+                ib[nb] = f
+                nb += 1
+            if not _outside_support(rx, ry, oxk, oyk, a2_ff, b2_ff):  # term B: point Y_f, fibre k
+                brx[nb] = -rx
+                bry[nb] = -ry
+                box[nb] = oxk
+                boy[nb] = oyk
+                ia[nb] = f
+                ib[nb] = k
+                nb += 1
+        _terms_block(nb, brx, bry, box, boy, bg, bsw, half, delta, w, wd, c, ux, uy, vt)
+        e_ff, e_sm, n_in = _accumulate_block(nb, w, wd, c, ux, uy, vt, ia, ib, gY, gY, gth, want_grad,
+                                             e_ff, e_sm, n_in)
     # ---- alignment: c1 sin^2(theta_k - theta_m) per link
     ca = al_factor * c1
     for p in range(links.shape[0]):
