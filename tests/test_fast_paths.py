@@ -15,12 +15,30 @@ from ecmfate.neighbours import (
     pairs_within_brute,
 )
 from ecmfate.params import Params
-from ecmfate.state import wrap_positions, wrap_positions_reference
+from ecmfate.state import wrap_angles, wrap_angles_reference, wrap_positions, wrap_positions_reference
 
 
 def _sorted_pairs(p):
     p = np.asarray(p).reshape(-1, 2)
     return p[np.lexsort((p[:, 1], p[:, 0]))]
+
+
+def test_wrap_angles_equals_its_numpy_twin_bit_for_bit():
+    """Angles of every size, the edges +-pi/2 and their neighbours, odd and even multiples of pi, and
+    (through the twin itself) NaN and +-inf: wrapped angles and flips equal, bit for bit."""
+    rng = np.random.default_rng(3)
+    h = 0.5 * np.pi
+    edges = [h, -h, np.nextafter(h, 0), np.nextafter(h, 4), np.nextafter(-h, 0), np.nextafter(-h, -4), 0.0, -0.0,
+             np.pi, -np.pi, 3 * h, -3 * h, 1e-300, 1e6 * np.pi + h]
+    for theta in (rng.uniform(-h, h, 3000), rng.uniform(-40, 40, 3000), np.array(edges),
+                  rng.normal(0, 1e3, (50, 4)), np.array([0.3, np.nan, np.inf, -np.inf])):
+        with np.errstate(invalid="ignore"):  # NaN / inf (the last case): NumPy's warnings, as before
+            w, f = wrap_angles(theta)
+            wr, fr = wrap_angles_reference(np.array(theta, float))
+        assert w.shape == theta.shape and f.shape == theta.shape
+        assert np.array_equal(w.view(np.int64), wr.view(np.int64)) and np.array_equal(f, fr)
+        ok = np.isfinite(theta)
+        assert np.all((w[ok] >= -h) & (w[ok] < h))
 
 
 @pytest.mark.parametrize("L", [10.0, 36.05551275463989])

@@ -23,7 +23,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-__all__ = ["Tissue", "PHASES", "wrap_positions", "wrap_positions_reference", "wrap_angles", "minimal_image"]
+__all__ = ["Tissue", "PHASES", "wrap_positions", "wrap_positions_reference", "wrap_angles", "wrap_angles_reference",
+           "minimal_image"]
 
 PHASES = ("initial", "homeostasis", "injured", "reconstruction")
 
@@ -66,9 +67,41 @@ def minimal_image(d: np.ndarray, box_length: float) -> np.ndarray:
     return d - box_length * np.round(d / box_length)
 
 
+@njit(cache=True)
+def _wrap_angles_kernel(theta, wrapped, flipped):
+    """The loop of :func:`wrap_angles_reference`, element by element (the same operations).
+    Returns False, at once, on a non-finite angle (left to the reference's NumPy semantics)."""
+    half_pi = 0.5 * np.pi
+    for k in range(theta.shape[0]):
+        if not np.isfinite(theta[k]):
+            return False
+        n = np.floor((theta[k] + half_pi) / np.pi)
+        w = theta[k] - n * np.pi
+        if w >= half_pi:
+            w -= np.pi
+            n += 1
+        if w < -half_pi:
+            w += np.pi
+            n -= 1
+        wrapped[k] = w
+        flipped[k] = (np.int64(n) % 2) != 0
+    return True
+
+
 def wrap_angles(theta: np.ndarray):
     """Wrap angles into [-pi/2, pi/2). Returns (wrapped, flipped) with flipped[k] True
-    where theta_k moved by an odd multiple of pi, i.e. where omega_k changed sign."""
+    where theta_k moved by an odd multiple of pi, i.e. where omega_k changed sign. numba kernel;
+    twin :func:`wrap_angles_reference` (the same numbers, bit for bit)."""
+    theta = np.ascontiguousarray(theta, np.float64)
+    wrapped = np.empty(theta.shape)
+    flipped = np.empty(theta.shape, np.bool_)
+    if not _wrap_angles_kernel(theta.reshape(-1), wrapped.reshape(-1), flipped.reshape(-1)):
+        return wrap_angles_reference(theta)
+    return wrapped, flipped
+
+
+def wrap_angles_reference(theta: np.ndarray):
+    """Slow, obvious NumPy twin of :func:`wrap_angles`."""
     n = np.floor((theta + 0.5 * np.pi) / np.pi)
     wrapped = theta - n * np.pi
     # guard the upper end against rounding

@@ -987,13 +987,17 @@ def constraint_violations(tissue: Tissue, params: Params | None = None) -> tuple
     return ov, le
 
 
-def _violations(X, R, Y, theta, pairs, ell, L, params: Params, nl: NeighbourLists):
-    """(max relative overlap, max |Psi| / L_f) with the current lists (valid for X)."""
+def _violations(X, R, Y, theta, pairs, ell, L, params: Params, nl: NeighbourLists, dirs=None):
+    """(max relative overlap, max |Psi| / L_f) with the current lists (valid for X); ``dirs``
+    (cos theta, sin theta), when at hand, spare the link errors their trigonometry (the same numbers)."""
     if not nl.is_valid(X, Y, R, L, params):
         _rebuild(nl, X, Y, R, L, params)
     ov = float(_cell_overlaps(X, R, nl.cell_cell, L)) if len(X) > 1 else 0.0
-    le = float(_link_errors_max(Y, theta, pairs, ell, L)) / params.L_f if len(pairs) else 0.0
-    return ov, le
+    if not len(pairs):
+        return ov, 0.0
+    if dirs is None:
+        return ov, float(_link_errors_max(Y, theta, pairs, ell, L)) / params.L_f
+    return ov, float(_links_residual_dirs(Y, dirs[0], dirs[1], pairs, ell, L, np.empty((len(pairs), 2)))) / params.L_f
 
 
 def _project_cluster_group(Y, theta, pairs, ell, L, params: Params, starts, le, trigger, settle_tol, stalled):

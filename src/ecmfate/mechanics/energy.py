@@ -304,9 +304,9 @@ def _eval(X, R, Y, theta, Wk, pairs, L, params: Params, nl: NeighbourLists, want
     (cos theta, sin theta) if already at hand (:func:`directions`)."""
     ff_factor, al_factor = _factors(params)
     ff_on = nl.fibre_fibre_active(pairs, params.repel_linked)
-    gX = np.zeros_like(X)
-    gY = np.zeros_like(Y)
-    gth = np.zeros_like(theta)
+    gX = np.zeros(X.shape)
+    gY = np.zeros(Y.shape)
+    gth = np.zeros(theta.shape)
     out = np.zeros(5)
     ox, oy = directions(theta) if dirs is None else dirs
     _energy_grad_kernel(X, R, Y, theta, ox, oy, Wk, nl.cell_fibre, nl.fibre_fibre, ff_on, pairs, L,

@@ -202,8 +202,30 @@ def _fibre_clusters(pairs: np.ndarray, starts: np.ndarray, m: int) -> np.ndarray
     return fc
 
 
+@njit(cache=True)
+def _all_finite(a):
+    for x in a:
+        if not math.isfinite(x):
+            return False
+    return True
+
+
 def _finite(*arrays) -> bool:
-    return all(bool(np.all(np.isfinite(a))) for a in arrays)
+    """True when every element of every (float) array is finite (NaN and +-inf are not)."""
+    return all(_all_finite(a.reshape(-1)) for a in arrays)
+
+
+def _clusters(nl: NeighbourLists, pairs: np.ndarray, m: int):
+    """(order, starts, fc) of the link clusters (:func:`_link_clusters`, :func:`_fibre_clusters`),
+    kept in ``nl`` while the link pairs and the number of fibres stay the same (most relax calls of
+    a protocol: a step that makes or breaks no link), so that each call does not recompute them."""
+    key = (m, pairs.tobytes())
+    got = nl.solver_clusters
+    if got[0] != key:
+        order, starts = _link_clusters(pairs, m)
+        got = (key, order, starts, _fibre_clusters(pairs[order], starts, m))
+        nl.solver_clusters = got
+    return got[1], got[2], got[3]
 
 
 def _warm_mu(nl: NeighbourLists, pairs: np.ndarray) -> np.ndarray:
@@ -280,13 +302,14 @@ def relax(tissue: Tissue, params: Params, nl: NeighbourLists | None = None) -> t
     if not _finite(t.W_cell):
         raise RelaxError("relax: non-finite cell-fibre strengths W_cell")
     Wk, R = t.W_cell, t.R
-    order, starts = _link_clusters(t.pairs, t.n_fibers)  # links grouped by cluster (fixed during relax)
-    pairs, ell = t.pairs[order], t.ell[order]
     rebuilds0 = nl.rebuilds if nl is not None else 0
     nl = update_neighbour_lists(nl, t, params)
+    order, starts, fc = _clusters(nl, t.pairs, t.n_fibers)  # links grouped by cluster (fixed during relax)
+    pairs, ell = t.pairs[order], t.ell[order]
     delta = params.solver_kink_smoothing
     X, Y, th = t.X, t.Y, t.theta
-    ov, le = _violations(X, R, Y, th, pairs, ell, L, params, nl)
+    dirs = directions(th)
+    ov, le = _violations(X, R, Y, th, pairs, ell, L, params, nl, dirs)
     ov_ok = params.solver_projection_tol_factor * params.overlap_tol  # solver targets: accepted
     # iterates stay within them; the projected gradient keeps model version 2's link bound (the
     # trigger): the wider one is for lbfgs, whose per-cluster step control froze a cluster whose
@@ -300,12 +323,12 @@ def relax(tissue: Tissue, params: Params, nl: NeighbourLists | None = None) -> t
         # RelaxInfo.energy_start, on demand
         start_input = (t.copy(), params)
         energy_start = None
-        w_, ov, le, _ = _project(X, R, Y, th, pairs, ell, L, params, nl, starts, initial=True)
+        w_, ov, le, links_moved = _project(X, R, Y, th, pairs, ell, L, params, nl, starts, initial=True)
         work += w_
-        dirs = directions(th)
+        if links_moved:  # otherwise Y and theta are as they were
+            dirs = directions(th)
         out, gX, gY, gth = _eval(X, R, Y, th, Wk, pairs, L, params, nl, True, delta, dirs)
     else:
-        dirs = directions(th)
         out, gX, gY, gth = _eval(X, R, Y, th, Wk, pairs, L, params, nl, True, delta, dirs)
         energy_start = float(out[0] + out[1] + out[2])
         start_input = None
@@ -319,7 +342,7 @@ def relax(tissue: Tissue, params: Params, nl: NeighbourLists | None = None) -> t
     mu = _warm_mu(nl, pairs)
     ctx = _Ctx(X=X, R=R, Y=Y, th=th, Wk=Wk, pairs=pairs, ell=ell, starts=starts, L=L, params=params, nl=nl,
                mu=mu, ov_ok=ov_ok, le_ok=le_ok, E=E, gX=gX, gY=gY, gth=gth, best=best, E_best=E_best,
-               E_exact=E_exact, scale=scale, work=work, dirs=dirs)
+               E_exact=E_exact, scale=scale, work=work, dirs=dirs, fc=fc)
     if params.solver_method == "projected_gradient":
         _loop_projected_gradient(ctx)
     elif params.solver_method == "lbfgs":
@@ -398,7 +421,7 @@ class _Ctx:
     held: np.ndarray | None = None    # per cluster: held at its link errors psi_ref (per link)
     psi_ref: np.ndarray | None = None
     long_projection: np.ndarray | None = None  # per cluster: did the last trial's projection move it
-    fc: np.ndarray | None = None                # further than its step? (fc: the fibres' clusters)
+    fc: np.ndarray | None = None                # further than its step? (fc: the fibres' clusters, -1: unlinked)
 
 
 LONG_PROJECTION = 2.0  # a cluster's projection is "long" when it moves a fibre further than this x its step
@@ -664,7 +687,7 @@ def _loop_lbfgs(c: _Ctx) -> None:
     if linked:
         c.per_cluster = True
         c.max_direct = DIRECT_MAX_LINKS
-        fc = _fibre_clusters(c.pairs, c.starts, m)
+        fc = c.fc
         sdY = np.empty((m, 2))
         sdth = np.empty(m)
         cf = np.ones(len(c.starts) - 1)  # per-cluster step factors
@@ -676,7 +699,6 @@ def _loop_lbfgs(c: _Ctx) -> None:
             c.raised = np.zeros(len(c.starts) - 1, np.bool_)
             c.held = np.zeros(len(c.starts) - 1, np.bool_)
             c.psi_ref = np.zeros((len(c.pairs), 2))
-        c.fc = fc
     while c.iterations < p.solver_max_iter:
         c.iterations += 1
         rho, rX, gTY, gTth = _stationary(c)

@@ -98,6 +98,7 @@ class NeighbourLists:
     solver_mu: tuple = field(default_factory=lambda: (np.zeros((0, 2), np.int64), np.zeros((0, 2))), repr=False)
     solver_history: tuple = field(default=((0, 0, b"", b""), ()), repr=False)
     solver_gamma: float = 0.0
+    solver_clusters: tuple = field(default=(None,), repr=False)  # (key, order, starts, fc): minimiser._clusters
     _ff_links: np.ndarray = field(default=None, repr=False)
     _ff_on: np.ndarray = field(default=None, repr=False)
 
