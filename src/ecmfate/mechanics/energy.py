@@ -77,6 +77,18 @@ def _terms_block(nb, rx, ry, ox, oy, g, sw, half, delta, w, wd, c, ux, uy, vt):
 
 
 @njit(cache=True)
+def _push(nb, rx, ry, ox, oy, a, b, brx, bry, box, boy, ia, ib):
+    """Put a candidate term (r, omega, its point a and fibre b) at row nb of a block; returns nb + 1."""
+    brx[nb] = rx
+    bry[nb] = ry
+    box[nb] = ox
+    boy[nb] = oy
+    ia[nb] = a
+    ib[nb] = b
+    return nb + 1
+
+
+@njit(cache=True)
 def _accumulate_block(nb, w, wd, c, ux, uy, vt, ia, ib, gP, gY, gth, want_grad, e, e_sm, n_in):
     """Add the block's terms inside their support (c != 0), in block order, to the energies
     e (W) and e_sm (W_delta), the count n_in and, when want_grad, the gradient: the point ia[j]
@@ -212,15 +224,9 @@ def _energy_grad_kernel(X, R, Y, theta, ox, oy, Wk, cf, ff, ff_on, links, L, L_f
             oyk = F[k, 3]
             if _outside_support(rx, ry, oxk, oyk, a2c[i], b2c[i]):
                 continue
-            brx[nb] = rx
-            bry[nb] = ry
-            box[nb] = oxk
-            boy[nb] = oyk
             bg[nb] = gc[i]
             bsw[nb] = Wk[k]
-            ia[nb] = i
-            ib[nb] = k
-            nb += 1
+            nb = _push(nb, rx, ry, oxk, oyk, i, k, brx, bry, box, boy, ia, ib)
         _terms_block(nb, brx, bry, box, boy, bg, bsw, half, delta, w, wd, c, ux, uy, vt)
         e_cf, e_sm, n_in = _accumulate_block(nb, w, wd, c, ux, uy, vt, ia, ib, gX, gY, gth, want_grad,
                                              e_cf, e_sm, n_in)
@@ -246,21 +252,9 @@ def _energy_grad_kernel(X, R, Y, theta, ox, oy, Wk, cf, ff, ff_on, links, L, L_f
             oxk = F[k, 2]
             oyk = F[k, 3]
             if not _outside_support(rx, ry, oxf, oyf, a2_ff, b2_ff):  # term A: point Y_k, fibre f
-                brx[nb] = rx
-                bry[nb] = ry
-                box[nb] = oxf
-                boy[nb] = oyf
-                ia[nb] = k
-                ib[nb] = f
-                nb += 1
+                nb = _push(nb, rx, ry, oxf, oyf, k, f, brx, bry, box, boy, ia, ib)
             if not _outside_support(rx, ry, oxk, oyk, a2_ff, b2_ff):  # term B: point Y_f, fibre k
-                brx[nb] = -rx
-                bry[nb] = -ry
-                box[nb] = oxk
-                boy[nb] = oyk
-                ia[nb] = f
-                ib[nb] = k
-                nb += 1
+                nb = _push(nb, -rx, -ry, oxk, oyk, f, k, brx, bry, box, boy, ia, ib)
         _terms_block(nb, brx, bry, box, boy, bg, bsw, half, delta, w, wd, c, ux, uy, vt)
         e_ff, e_sm, n_in = _accumulate_block(nb, w, wd, c, ux, uy, vt, ia, ib, gY, gY, gth, want_grad,
                                              e_ff, e_sm, n_in)
