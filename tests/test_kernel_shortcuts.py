@@ -302,3 +302,41 @@ def test_link_kernels_from_shared_directions_equal_their_own_trigonometry():
     prep_own = _links_prepare(th, pairs, ell, p.solver_theta_factor, starts, 64, NO_DIRS, NO_DIRS)
     prep_dirs = _links_prepare(th, pairs, ell, p.solver_theta_factor, starts, 64, ox, oy)
     assert all(np.array_equal(x, y) for x, y in zip(prep_own, prep_dirs))
+
+
+def test_finite_check_equals_numpy():
+    """mechanics.minimiser._finite (a numba loop) against np.isfinite on 1-D and 2-D arrays, with a
+    NaN, +inf or -inf in any position, and on empty arrays."""
+    from ecmfate.mechanics.minimiser import _finite
+
+    rng = np.random.default_rng(4)
+    arrays = [rng.normal(size=n) for n in (0, 1, 7)] + [rng.normal(size=(5, 2)), np.zeros((0, 2))]
+    assert _finite(*arrays)
+    for bad in (np.nan, np.inf, -np.inf):
+        for shape in ((6,), (4, 2)):
+            for pos in range(int(np.prod(shape))):
+                a = rng.normal(size=shape)
+                a.reshape(-1)[pos] = bad
+                assert _finite(a) == bool(np.all(np.isfinite(a))) is False
+                assert not _finite(arrays[2], a)
+
+
+def test_link_clusters_kept_in_the_lists_follow_the_link_set():
+    """The clusters that relax keeps in its neighbour lists (minimiser._clusters) equal those
+    computed afresh, also after links are made or broken and the same lists are passed on."""
+    from ecmfate.mechanics.minimiser import _clusters, _fibre_clusters
+
+    p, t = _linked(5)
+    nl = update_neighbour_lists(None, t, p)
+    rng = np.random.default_rng(6)
+    for _step in range(4):
+        for _ in range(2):  # the second call is served from the lists
+            order, starts, fc = _clusters(nl, t.pairs, t.n_fibers)
+            o2, s2 = _link_clusters(t.pairs, t.n_fibers)
+            assert np.array_equal(order, o2) and np.array_equal(starts, s2)
+            assert np.array_equal(fc, _fibre_clusters(t.pairs[o2], s2, t.n_fibers))
+        key = nl.solver_clusters[0]
+        keep = rng.random(t.n_links) < 0.8  # break about a fifth of the links
+        t.pairs, t.ell = t.pairs[keep], t.ell[keep]
+        _clusters(nl, t.pairs, t.n_fibers)
+        assert nl.solver_clusters[0] != key  # the lists hold the new link set's clusters
