@@ -76,7 +76,7 @@ def _terms_block(nb, rx, ry, ox, oy, g, sw, half, delta, w, wd, c, ux, uy, vt):
         w[j], wd[j], c[j], ux[j], uy[j], vt[j] = _term(rx[j], ry[j], ox[j], oy[j], half, g[j], sw[j] / g[j], delta)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _push(nb, rx, ry, ox, oy, a, b, brx, bry, box, boy, ia, ib):
     """Put a candidate term (r, omega, its point a and fibre b) at row nb of a block; returns nb + 1."""
     brx[nb] = rx
