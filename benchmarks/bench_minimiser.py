@@ -25,7 +25,7 @@
    with L-BFGS at residual 0.01, and the cost ratio.
 
 Wall clock on one core (numba kernels are serial); the machine may be shared: medians over the steps,
-each step the best of its repeats (the growth paths of 2 and 4; the protocols and 5 run once).
+each step the best of its repeats (the growth paths of 2, 4 and 5; the protocols run once).
 Writes benchmarks/out/minimiser.md.
 """
 
@@ -256,12 +256,14 @@ def bench_inputs(p: Params, states: dict, steps: int = 3, repeats: int = 3) -> l
     return lines + [""] + summary
 
 
-def bench_scale16(p: Params, methods) -> list[str]:
+def bench_scale16(p: Params, methods, repeats: int = 3) -> list[str]:
     """Growth steps on the 1x state of bench_mechanics and on its 4 x 4 tiled copy (the same local
     structure at 16x the area: both follow nearly the same path, so the iteration counts match and the
     ratio measures the cost scaling) and on a fresh random 16x state. The iteration counts of
     successive steps vary by 50x (a few steps need hundreds), so the table gives the total over the
-    steps (first 2 left out) and the time per iteration as well as the median."""
+    steps (first 2 left out) and the time per iteration as well as the median. Each path is run
+    ``repeats`` times and each step's time is its best (:func:`timed_path`; until 2026-12-22 one run,
+    whose 1x steps of a few ms moved the ratio by up to +-30 % on a shared machine)."""
     sys.path.insert(0, str(Path(__file__).parent))
     from bench_mechanics import paper_state, tiled
 
@@ -276,16 +278,8 @@ def bench_scale16(p: Params, methods) -> list[str]:
         q = p.replace(**over)
         runs = {}
         for name, t in (("1x", base), ("tiled", tiled(base, 4)), ("fresh random", big_r)):
-            nl, cur, ts, its = None, t, [], []
-            for _ in range(10):
-                g = cur.copy()
-                g.R = np.cbrt(g.R**3 + 7e-4)
-                t0 = time.perf_counter()
-                cur, info = mechanics.relax(g, q, nl)
-                ts.append(time.perf_counter() - t0)
-                its.append(info.iterations)
-                nl = info.neighbour_lists
-            runs[name] = (ts[2:], its[2:])
+            ts, path = timed_path(t, q, 10, repeats)
+            runs[name] = (ts[2:], [info.iterations for _, _, info in path[2:]])
         t1, i1 = runs["1x"]
         for name in ("tiled", "fresh random"):
             t16, i16 = runs[name]
@@ -326,7 +320,7 @@ def main(argv=None) -> int:
     if a.inputs:
         text += bench_inputs(p, states, repeats=a.repeats) + [""]
     if a.scale16:
-        text += bench_scale16(p, [("lbfgs, residual 0.01", CONFIGS[3][1])]) + [""]
+        text += bench_scale16(p, [("lbfgs, residual 0.01", CONFIGS[3][1])], repeats=a.repeats) + [""]
     OUT.mkdir(exist_ok=True)
     (OUT / "minimiser.md").write_text("\n".join(text) + "\n")
     print("\n".join(text))
