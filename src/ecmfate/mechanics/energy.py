@@ -163,9 +163,10 @@ def _energy_grad_kernel(X, R, Y, theta, ox, oy, Wk, cf, ff, ff_on, links, L, L_f
     and :func:`_outside_support`), a second evaluates their terms (:func:`_terms_block`, SIMD),
     a third adds them up in the order of the pairs (:func:`_accumulate_block`). Each sum receives
     the same terms in the same order as in a loop that evaluates every term where it finds it, so
-    the numbers are the same bit for bit (tests/test_kernel_shortcuts.py); the kernel is about
-    15-20 % faster (2026-12-22, no new model version). Fibre positions and directions are read
-    from one table F = (Y, cos theta, sin theta) per fibre (one cache line per random access)."""
+    the numbers are the same bit for bit (tests/test_kernel_shortcuts.py); the kernel is 12-22 %
+    faster on its own and about 8 % inside the minimiser's loop (2026-12-22, no new model version;
+    docs/performance.md). Fibre positions and directions are read from one table
+    F = (Y, cos theta, sin theta) per fibre (one 32-byte read per random access instead of four)."""
     half = 0.5 * L_f
     invL = 1.0 / L
     n = X.shape[0]
