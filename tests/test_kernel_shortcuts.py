@@ -143,7 +143,7 @@ def _kernel_per_pair(X, R, Y, theta, Wk, cf, ff, ff_on, links, L, L_f, d0, W_ff,
 
     half, invL = 0.5 * L_f, 1.0 / L
     gX, gY, gth = np.zeros_like(X), np.zeros_like(Y), np.zeros_like(theta)
-    ox, oy = np.cos(theta), np.sin(theta)
+    ox, oy = [math.cos(x) for x in theta], [math.sin(x) for x in theta]  # libm, as the kernels (not NumPy's SIMD)
     e = [0.0, 0.0, 0.0]
     e_sm, n_in = 0.0, 0
 
