@@ -317,7 +317,7 @@ def test_finite_check_equals_numpy():
             for pos in range(int(np.prod(shape))):
                 a = rng.normal(size=shape)
                 a.reshape(-1)[pos] = bad
-                assert _finite(a) == bool(np.all(np.isfinite(a))) is False
+                assert _finite(a) is False and not np.all(np.isfinite(a))
                 assert not _finite(arrays[2], a)
 
 
