@@ -112,7 +112,7 @@ def _outcome_not(kind, nu_f, P_f, unwanted):
 
 def _counts(o: pd.DataFrame) -> str:
     c = o["outcome"].value_counts().to_dict()
-    return ", ".join(f"{k} {c[k]}" for k in ("regeneration", "unstructured", "scar", "n/a") if k in c)
+    return ", ".join(f"{k} {c[k]}" for k in ("regeneration", "unstructured", "overfilled", "scar", "n/a") if k in c)
 
 
 def _list(o: pd.DataFrame) -> str:

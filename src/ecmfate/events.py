@@ -237,11 +237,22 @@ def inseminate_fibers(tissue: Tissue, fields: Fields, params: Params, rng: np.ra
     """Fibre diamonds at the accepted points of the nu_f(X) Poisson process (paper sec. 2 (i)).
 
     Each accepted point gets a diamond of major-axis angle phi ~ U[0, 2 pi); new fibres
-    have is_new = True. Each crossing between a new fibre and any other fibre (old, or new
-    from another diamond; not the diamond's own internal pairs) is linked independently with
-    probability P_f at creation, ell at the intersection. Random stream: that of
-    :func:`poisson_points`, one phi per diamond, one uniform per crossing.
-    Returns (tissue, n_diamonds, n_external_links)."""
+    have is_new = True. The paper: "the insemination of a new fiber is modeled by the
+    insemination of a group of 4 fiber elements organized in linked 'diamond' configurations
+    [...] we suppose that newly inseminated fibers can link with their neighbors when they
+    intersect with a fixed probability P_f, at the time they are created". Its four vertex
+    crossings are linked
+
+    * ``diamond_links = "always"``: all four, at birth (the first sentence read as a rule);
+    * ``diamond_links = "P_f"``: each independently with probability P_f (the sides are new
+      fibres that intersect each other, so the second sentence applies to them as to every
+      other crossing; at P_f = 0 a diamond is four free elements).
+
+    Each crossing between a new fibre and any other fibre (old, or new from another diamond;
+    not the diamond's own vertex pairs) is linked independently with probability P_f at
+    creation, ell at the intersection. Random stream: that of :func:`poisson_points`, one phi
+    per diamond, [``"P_f"`` only: one uniform per vertex link, 4 per diamond,] one uniform per
+    crossing. Returns (tissue, n_diamonds, n_external_links)."""
     k = refinement(params.nu_f, params)
     X = poisson_points(lambda P: nu_f(fields, P, params), params.nu_f, params, rng, k)
     phi = rng.uniform(0.0, 2.0 * math.pi, size=len(X))
@@ -251,6 +262,9 @@ def inseminate_fibers(tissue: Tissue, fields: Fields, params: Params, rng: np.ra
     Yd, thd, pd, elld = diamonds(X, phi, params)
     new = tissue.add_fibers(wrap_positions(Yd, L), thd, is_new=True)
     start = int(new[0])
+    if params.diamond_links == "P_f":
+        vertex = rng.random(len(pd)) < params.P_f
+        pd, elld = pd[vertex], elld[vertex]
     tissue.add_links(pd + start, elld)
     # crossings of the new fibres with every fibre
     Yw = wrap_positions(tissue.Y, L)  # the cell lists want positions in [-L/2, L/2)

@@ -14,6 +14,11 @@ cells, no organisation"). On the means over the seeds of one (tissue, nu_D*, nu_
 * otherwise **scar** if N_E <= ``scar_cell_ratio`` (default 0.8 = 1 - N_E0: at least a 20 % cell
   deficit) and n_links / n_links_pre >= ``scar_link_ratio`` (default 1: at least as many links
   in the region as before the injury, i.e. a network at least as interconnected);
+* otherwise **overfilled** if N_E >= ``overfill_cell_ratio`` (default 1.2 = 1 + N_E0: at least a
+  20 % cell excess, the mirror of the scar's deficit). The paper's unstructured tissue has "the same
+  number of cells as before injury"; a wound that refills to 1.5 or 2 times its old cell count is
+  neither that nor a scar, and the paper has no word for it, so it gets its own class rather than
+  being counted as unstructured;
 * otherwise **unstructured**.
 """
 
@@ -24,12 +29,13 @@ import math
 import pandas as pd
 
 __all__ = ["classify_outcome", "outcome_table", "rule_text", "REGENERATION_MAX", "SCAR_CELL_RATIO",
-           "SCAR_LINK_RATIO", "OUTCOMES"]
+           "SCAR_LINK_RATIO", "OVERFILL_CELL_RATIO", "OUTCOMES"]
 
 REGENERATION_MAX = 1.0
 SCAR_CELL_RATIO = 0.8
 SCAR_LINK_RATIO = 1.0
-OUTCOMES = ("regeneration", "unstructured", "scar")
+OVERFILL_CELL_RATIO = 1.2
+OUTCOMES = ("regeneration", "unstructured", "overfilled", "scar")
 
 
 def _check(df: pd.DataFrame, needed, region: str | None = None, what="outcome_table") -> pd.DataFrame:
@@ -45,24 +51,29 @@ def _check(df: pd.DataFrame, needed, region: str | None = None, what="outcome_ta
 
 
 def rule_text(regeneration_max: float = REGENERATION_MAX, scar_cell_ratio: float = SCAR_CELL_RATIO,
-              scar_link_ratio: float = SCAR_LINK_RATIO) -> str:
+              scar_link_ratio: float = SCAR_LINK_RATIO, overfill_cell_ratio: float = OVERFILL_CELL_RATIO) -> str:
     """The rule in one plain-text line (for tables and reports)."""
     return (f"regeneration if mean Upsilon < {regeneration_max:g}; otherwise scar if mean N_E <= {scar_cell_ratio:g} "
-            f"and mean links/links_pre >= {scar_link_ratio:g}; otherwise unstructured")
+            f"and mean links/links_pre >= {scar_link_ratio:g}; otherwise overfilled if mean N_E >= "
+            f"{overfill_cell_ratio:g}; otherwise unstructured")
 
 
 def classify_outcome(upsilon: float, N_E: float, link_ratio: float, regeneration_max: float = REGENERATION_MAX,
-                     scar_cell_ratio: float = SCAR_CELL_RATIO, scar_link_ratio: float = SCAR_LINK_RATIO) -> str:
-    """The reading of one (mean) outcome: "regeneration", "scar", "unstructured", or "n/a" when
-    Upsilon is missing (rule in the module docstring). ``N_E`` = n_cells / n_cells_pre and
+                     scar_cell_ratio: float = SCAR_CELL_RATIO, scar_link_ratio: float = SCAR_LINK_RATIO,
+                     overfill_cell_ratio: float = OVERFILL_CELL_RATIO) -> str:
+    """The reading of one (mean) outcome: "regeneration", "scar", "overfilled", "unstructured", or
+    "n/a" when Upsilon is missing (rule in the module docstring). ``N_E`` = n_cells / n_cells_pre and
     ``link_ratio`` = n_links / n_links_pre in the region; a missing value fails its test."""
     if upsilon is None or not math.isfinite(upsilon):
         return "n/a"
     if upsilon < regeneration_max:
         return "regeneration"
-    cells_lost = N_E is not None and math.isfinite(N_E) and N_E <= scar_cell_ratio
+    known = N_E is not None and math.isfinite(N_E)
+    cells_lost = known and N_E <= scar_cell_ratio
     linked = link_ratio is not None and math.isfinite(link_ratio) and link_ratio >= scar_link_ratio
-    return "scar" if (cells_lost and linked) else "unstructured"
+    if cells_lost and linked:
+        return "scar"
+    return "overfilled" if known and N_E >= overfill_cell_ratio else "unstructured"
 
 
 def outcome_table(table: pd.DataFrame, region: str | None = None, **rule) -> pd.DataFrame:

@@ -225,6 +225,14 @@ class Params:
                              "geometry not in the paper: L_f - 2 * overhang (model-notes sec. 8.4)", symbol="s_r")
     diamond_half_angle: float = _d(math.pi / 6, "half-angle between each side and the major axis",
                                    "not in the paper (model-notes sec. 8.4)", symbol="alpha")
+    diamond_links: str = _d("always", "links at a new diamond's four vertex crossings: 'always' (all four "
+                            "linked at birth) or 'P_f' (each linked with probability P_f, like every other "
+                            "crossing of a new fibre)",
+                            "the paper: 'the insemination of a new fiber is modeled by the insemination of a "
+                            "group of 4 fiber elements organized in linked diamond configurations' and 'newly "
+                            "inseminated fibers can link with their neighbors when they intersect with a fixed "
+                            "probability P_f, at the time they are created'; the two sentences allow either "
+                            "reading (docs/model.md sec. 3 and 6.6)")
     # -------------------------------------------------------------- signals (SPH)
     h_sph: float = _p(0.4, "SPH kernel radius h = L_f/3", symbol="h")
     rho_R_star: float = _d(1.0, "SPH regulariser rho_R*", "not in the paper (model-notes sec. 8.5)",
@@ -325,6 +333,8 @@ class Params:
         if self.cell_population_cap not in ("always", "homeostasis", "never"):
             raise ParameterError("parameter 'cell_population_cap' must be 'always', 'homeostasis' or 'never', "
                                  f"got {self.cell_population_cap!r}")
+        if self.diamond_links not in ("always", "P_f"):
+            raise ParameterError(f"parameter 'diamond_links' must be 'always' or 'P_f', got {self.diamond_links!r}")
         if self.homeostasis_start not in ("inseminate", "seeded"):
             raise ParameterError("parameter 'homeostasis_start' must be 'inseminate' or 'seeded', "
                                  f"got {self.homeostasis_start!r}")
@@ -396,6 +406,7 @@ class Params:
 
     #: parameters that first matter after the injury (the homeostasis never reads them)
     RECONSTRUCTION_ONLY = ("t_reconstruction", "nu_f", "P_f", "nu_R", "nu_D", "diamond_side", "diamond_half_angle",
+                           "diamond_links",
                            "h_sph", "rho_R_star", "d0_sph", "m_sph", "D_radius", "cfl",
                            "sph_boundary_x", "sph_max_substeps")
     #: parameters read only by the quantifiers
@@ -431,7 +442,7 @@ class Params:
 
     #: options added after the random streams were fixed: they enter :meth:`physics_json` only
     #: when they differ from their default, so that adding them changed no trajectory
-    ADDED_OPTIONS = ("homeostasis_start", "density_smoothing_length", "solver_link_accept_factor",
+    ADDED_OPTIONS = ("homeostasis_start", "density_smoothing_length", "diamond_links", "solver_link_accept_factor",
                      "solver_residual_force_floor", "solver_projection_guard", "solver_newton_settle",
                      "solver_hold_stalled_clusters")
 

@@ -8,22 +8,24 @@
 wildcard_constraints:
     variant=_alt(sorted(CAL_VARIANTS)),
     case=_alt(sorted(CAL_CASES)),
+    hkey=_alt([re.escape(k) for k in sorted(CAL_HKEYS)]),
 
 
 rule cal_homeostasis:
-    """Homeostasis of one tissue and seed under one variant."""
+    """Homeostasis of one tissue and seed under one set of homeostasis-stage overrides (shared by the
+    variants that have them)."""
     input:
         WARM,
     output:
         CAL_HOM,
     log:
-        "logs/calibration/{variant}/homeostasis/{tissue}/seed~{seed}.log",
+        "logs/calibration/homeostasis/{hkey}/{tissue}/seed~{seed}.log",
     benchmark:
-        "logs/benchmarks/calibration/{variant}/homeostasis/{tissue}/seed~{seed}.tsv"
+        "logs/benchmarks/calibration/homeostasis/{hkey}/{tissue}/seed~{seed}.tsv"
     params:
         chi_l=lambda wc: tissue_param(wc, "chi_l"),
         nu_d=lambda wc: tissue_param(wc, "nu_d"),
-        sets=lambda wc: cal_sets(wc.variant, "homeostasis", "output"),
+        sets=lambda wc: cal_sets(CAL_HKEYS[wc.hkey], "homeostasis", "output"),
         model_version=MODEL_VERSION,
     threads: 1
     resources:
@@ -43,7 +45,7 @@ rule cal_injure:
     output:
         CAL_INJ,
     log:
-        "logs/calibration/{variant}/injure/{tissue}/seed~{seed}.log",
+        "logs/calibration/injure/{hkey}/{tissue}/seed~{seed}.log",
     params:
         model_version=MODEL_VERSION,
     threads: 1
@@ -59,7 +61,7 @@ rule cal_injure:
 rule cal_reconstruct:
     """One anchor case and seed under one variant, with its quantifiers."""
     input:
-        lambda wc: CAL_INJ.format(variant=wc.variant, tissue=_case(wc)["tissue"], seed=wc.seed),
+        lambda wc: CAL_INJ.format(hkey=cal_hkey(wc.variant), tissue=_case(wc)["tissue"], seed=wc.seed),
     output:
         h5=CAL_REC,
         csv=CAL_QUANT,

@@ -1,6 +1,7 @@
 # Helpers shared by all rules: config validation, the grid, canonical wildcard values
 # and the path patterns of every output. No model logic here: rules call the ecmfate package.
 import itertools
+import re
 import shlex
 import sys
 from pathlib import Path

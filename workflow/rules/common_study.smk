@@ -65,8 +65,10 @@ CAL_VARIANTS = CAL["variants"]
 CAL_CASES = CAL["cases"]
 CAL_REGION = CAL.get("region", "wound")
 
-CAL_HOM = "results/calibration/{variant}/homeostasis/{tissue}/seed~{seed}.h5"
-CAL_INJ = "results/calibration/{variant}/injured/{tissue}/seed~{seed}.h5"
+# A homeostasis (and its cut) depends only on a variant's overrides that the homeostasis reads
+# (Params.stage_of): variants that agree on those share one, under a directory named by them.
+CAL_HOM = "results/calibration/homeostasis/{hkey}/{tissue}/seed~{seed}.h5"
+CAL_INJ = "results/calibration/injured/{hkey}/{tissue}/seed~{seed}.h5"
 CAL_REC = "results/calibration/{variant}/reconstruction/{case}/seed~{seed}.h5"
 CAL_QUANT = "results/calibration/{variant}/quantifiers/{case}/seed~{seed}.csv"
 CAL_RUNS = "results/calibration/runs.csv"
@@ -88,19 +90,35 @@ def _cal_overrides(variant):
     return {**(config.get("model", {}) or {}), **(CAL.get("base", {}) or {}), **(CAL_VARIANTS[variant].get("set") or {})}
 
 
+def _hom_overrides(variant):
+    return {k: v for k, v in sorted(_cal_overrides(variant).items()) if Params.stage_of(k) in ("homeostasis", "output")}
+
+
+def _fmt_set(v):
+    if isinstance(v, (list, tuple)):
+        return ",".join(fmt(x) for x in v)
+    if isinstance(v, bool):
+        return str(v).lower()
+    return v if isinstance(v, str) else fmt(v)
+
+
+def cal_hkey(variant):
+    """The directory of a variant's homeostasis: its homeostasis-stage overrides as NAME-VALUE joined
+    by '__' ('defaults' when there are none), e.g. cell_population_cap-never__density_smoothing_length-4."""
+    o = _hom_overrides(variant)
+    return "__".join(f"{k}-{_fmt_set(v)}" for k, v in o.items()) or "defaults"
+
+
+CAL_HKEYS = {cal_hkey(v): v for v in reversed(list(CAL_VARIANTS))}  # hkey -> a variant that has it
+
+
 def cal_sets(variant, *stages):
     """--set options of a variant's overrides read by these stages (Params.stage_of)."""
     out = []
     for k, v in sorted(_cal_overrides(variant).items()):
         if Params.stage_of(k) not in stages:
             continue
-        if isinstance(v, (list, tuple)):
-            v = ",".join(fmt(x) for x in v)
-        elif isinstance(v, bool):
-            v = str(v).lower()
-        elif not isinstance(v, str):
-            v = fmt(v)
-        out.append(f"--set {shlex.quote(f'{k}={v}')}")
+        out.append(f"--set {shlex.quote(f'{k}={_fmt_set(v)}')}")
     return " ".join(out)
 
 

@@ -19,12 +19,13 @@ import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 
-from ..outcomes import OUTCOMES, REGENERATION_MAX, SCAR_CELL_RATIO, SCAR_LINK_RATIO, classify_outcome, outcome_table
+from ..outcomes import (OUTCOMES, OVERFILL_CELL_RATIO, REGENERATION_MAX, SCAR_CELL_RATIO, SCAR_LINK_RATIO,
+                        classify_outcome, outcome_table)
 from ..outcomes import _check as _check_table
 from .style import fmt_number, nu_f_colours, use_style
 
 __all__ = ["upsilon_vs_Pf", "upsilon_panels", "phase_map", "classify_outcome", "outcome_table", "summarise",
-           "REGENERATION_MAX", "SCAR_CELL_RATIO", "SCAR_LINK_RATIO", "OUTCOMES"]
+           "REGENERATION_MAX", "SCAR_CELL_RATIO", "SCAR_LINK_RATIO", "OVERFILL_CELL_RATIO", "OUTCOMES"]
 
 _NEEDED = ("nu_f", "P_f", "seed", "upsilon")
 
@@ -118,13 +119,14 @@ def upsilon_panels(df_by_panel: Mapping[str, pd.DataFrame], suptitle: str = "", 
 # claims report); imported above and re-exported here.
 
 
-_SHORT = {"regeneration": "regeneration", "unstructured": "unstructured", "scar": "scar", "n/a": "n/a"}
+_SHORT = {"regeneration": "regeneration", "unstructured": "unstructured", "overfilled": "overfilled", "scar": "scar",
+          "n/a": "n/a"}
 
 
 def phase_map(table: pd.DataFrame, region: str | None = None, **rule) -> Figure:
     """Beyond the paper: heat maps of the mean Upsilon over (nu_f*, P_f), one per tissue
     (columns) and nu_D* (rows), each cell annotated with its mean Upsilon and its reading
-    "regeneration" / "unstructured" / "scar" (:func:`classify_outcome`, rule in the module
+    "regeneration" / "unstructured" / "overfilled" / "scar" (:func:`classify_outcome`, rule in the module
     docstring; ``rule`` overrides its thresholds). ``table``: the upsilon table."""
     use_style()
     out = outcome_table(table, region=region, **rule)
@@ -178,7 +180,8 @@ def phase_map(table: pd.DataFrame, region: str | None = None, **rule) -> Figure:
     rm = rule.get("regeneration_max", REGENERATION_MAX)
     sc = rule.get("scar_cell_ratio", SCAR_CELL_RATIO)
     sl = rule.get("scar_link_ratio", SCAR_LINK_RATIO)
+    ov = rule.get("overfill_cell_ratio", OVERFILL_CELL_RATIO)
     fig.suptitle(rf"Outcome map: regeneration if $\Upsilon<{rm:g}$; scar if $\Upsilon\geq{rm:g}$, "
-                 rf"$N_E\leq{sc:g}$ and links/links$_{{pre}}\geq{sl:g}$; otherwise unstructured",
-                 fontsize="small")
+                 rf"$N_E\leq{sc:g}$ and links/links$_{{pre}}\geq{sl:g}$; overfilled if $N_E\geq{ov:g}$; "
+                 "otherwise unstructured", fontsize="small")
     return fig
