@@ -284,21 +284,95 @@ def test_fibre_insemination_P_f_extremes(P_f):
         assert links == old_pairs | internal | involving_new
 
 
-def test_fibre_insemination_statistics():
-    p = Params(nu_f=2.0, P_f=0.3)
+def _vertex_pairs(n0, nd):
+    return {(n0 + 4 * d + i, n0 + 4 * d + j) for d in range(nd) for i, j in [(0, 1), (1, 2), (2, 3), (0, 3)]}
+
+
+def _linked_counts(p, seeds=range(3)):
+    """Insemination at P_f on random networks: per kind of crossing of a new fibre (its diamond's
+    vertices; an old fibre; another diamond's fibre), (number linked, number of crossings); and the
+    largest |ell - the intersection's abscissae| over the new links."""
     rng = np.random.default_rng(11)
-    nd_tot = ne_tot = cross_tot = 0
-    for seed in range(3):
+    counts = {"vertex": [0, 0], "old": [0, 0], "other_new": [0, 0]}
+    nd_tot, ell_err = 0, 0.0
+    for seed in seeds:
         t = network(p, 20 + seed, 0.4)
         n0 = t.n_fibers
+        old_links = pair_set(t.pairs)
         t, nd, ne = inseminate_fibers(t, _edge_fields(p), p, rng)
         nd_tot += nd
-        ne_tot += ne
-        cand, _, _ = crossing_pairs(t.Y, t.theta, p.L_f, t.box_length)
-        internal = {(n0 + 4 * d + i, n0 + 4 * d + j) for d in range(nd) for i, j in [(0, 1), (1, 2), (2, 3), (0, 3)]}
-        cross_tot += len({q for q in pair_set(cand) if max(q) >= n0} - internal)
+        cand, s, u = crossing_pairs(t.Y, t.theta, p.L_f, t.box_length)
+        cross = {q: (a, b) for q, a, b in zip(map(tuple, cand.tolist()), s, u)}
+        links = {tuple(map(int, q)): e for q, e in zip(t.pairs, t.ell)}
+        new_links = set(links) - old_links
+        assert new_links <= set(cross)  # every new link sits at a crossing
+        for q in new_links:
+            ell_err = max(ell_err, float(np.abs(np.asarray(cross[q]) - links[q]).max()))
+        vertex = _vertex_pairs(n0, nd)
+        for q in cross:
+            if max(q) < n0:
+                continue
+            kind = "vertex" if q in vertex else ("old" if min(q) < n0 else "other_new")
+            counts[kind][1] += 1
+            counts[kind][0] += q in new_links
+    return counts, nd_tot, ell_err
+
+
+def test_fibre_insemination_statistics():
+    """Diamonds are born at nu_f(X) (here nu_f*); every crossing of a new fibre with an old fibre,
+    and with another diamond's fibre, is linked with probability P_f, at the intersection."""
+    p = Params(nu_f=2.0, P_f=0.3)
+    counts, nd_tot, ell_err = _linked_counts(p)
     within_3_sigma(nd_tot, 3 * p.N_omega, 1 - math.exp(-2.0 * p.sample_area * p.dt))
-    within_3_sigma(ne_tot, cross_tot, 0.3)
+    within_3_sigma(*counts["old"], 0.3)
+    within_3_sigma(*counts["other_new"], 0.3)
+    assert counts["vertex"][0] == counts["vertex"][1] == 4 * nd_tot  # diamond_links = "always"
+    assert ell_err < 1e-9
+
+
+@pytest.mark.parametrize("P_f", [0.0, 1.0])
+def test_diamond_vertex_links_at_P_f_extremes(P_f):
+    """diamond_links = "P_f": at P_f = 0 a diamond is four free elements (no new link at all), at
+    P_f = 1 its four vertices and every other crossing of its fibres are linked."""
+    p = Params(nu_f=2.0, P_f=P_f, diamond_links="P_f")
+    t = network(p, 10, 0.4)
+    n0, old = t.n_fibers, pair_set(t.pairs)
+    t, nd, ne = inseminate_fibers(t, _edge_fields(p), p, np.random.default_rng(10))
+    assert nd > 50 and t.n_fibers == n0 + 4 * nd
+    links = pair_set(t.pairs)
+    assert t.link_errors().max() < 1e-12
+    if P_f == 0.0:
+        assert links == old and ne == 0
+    else:
+        cand, _, _ = crossing_pairs(t.Y, t.theta, p.L_f, t.box_length)
+        involving_new = {q for q in pair_set(cand) if max(q) >= n0}
+        assert _vertex_pairs(n0, nd) <= links and involving_new <= links
+        assert links == old | involving_new
+        assert t.n_links == len(old) + 4 * nd + ne
+
+
+def test_diamond_vertex_links_are_drawn_with_probability_P_f():
+    """diamond_links = "P_f", P_f = 0.3: the fraction of vertex crossings linked is 0.3 (a rule
+    that linked them always, never, or with another probability fails), independently of the
+    other crossings, which keep P_f."""
+    p = Params(nu_f=2.0, P_f=0.3, diamond_links="P_f")
+    counts, nd_tot, ell_err = _linked_counts(p)
+    assert counts["vertex"][1] == 4 * nd_tot and nd_tot > 150
+    within_3_sigma(*counts["vertex"], 0.3)
+    within_3_sigma(*counts["old"], 0.3)
+    within_3_sigma(*counts["other_new"], 0.3)
+    assert ell_err < 1e-9
+
+
+def test_diamond_links_is_a_checked_reconstruction_option():
+    from ecmfate.params import ParameterError
+
+    with pytest.raises(ParameterError, match="diamond_links"):
+        Params(diamond_links="sometimes")
+    assert Params.stage_of("diamond_links") == "reconstruction"
+    # at its default it stays out of the random streams' key (today's runs draw the same numbers)
+    assert "diamond_links" not in Params().stream_key()
+    assert "diamond_links" in Params(diamond_links="P_f").stream_key()
 
 
 def test_no_fibres_where_the_tissue_is_flat():
