@@ -9,6 +9,7 @@ import yaml
 from workflow_helpers import ROOT, SMOKE, planned_jobs, snakemake
 
 from ecmfate.calibration import SUMMARY_COLUMNS, runs_table, summary_table
+from ecmfate.params import Params
 from ecmfate.plotting.calibration import calibration_figure
 
 CAL = yaml.safe_load((ROOT / "config" / "calibration.yaml").read_text())["calibration"]
@@ -29,14 +30,18 @@ SMALL = {"seeds": [1, 2], "screen": True, "confirm": ["a"],
 def test_paper_calibration_plan():
     """config/calibration.yaml as shipped: every variant screened with seed 1, `confirm` with all seeds."""
     jobs = planned_jobs(ROOT, "calibration", "--forceall")
-    hom = rec = 0
+    homeostases, rec = set(), 0
     for name, v in CAL["variants"].items():
-        seeds = len(CAL["seeds"]) if (not CAL["screen"] or name in CAL.get("confirm", [])) else 1
+        seeds = CAL["seeds"] if (not CAL["screen"] or name in CAL.get("confirm", [])) else CAL["seeds"][:1]
         cases = v.get("cases") or list(CAL["cases"])
-        hom += seeds * len({CAL["cases"][c]["tissue"] for c in cases})
-        rec += seeds * len(cases)
+        # one homeostasis per tissue, seed and set of overrides the homeostasis reads (shared by variants)
+        hom_key = tuple(sorted((k, str(x)) for k, x in (v.get("set") or {}).items()
+                               if Params.stage_of(k) in ("homeostasis", "output")))
+        homeostases |= {(hom_key, CAL["cases"][c]["tissue"], s) for c in cases for s in seeds}
+        rec += len(seeds) * len(cases)
+    hom = len(homeostases)
     assert jobs["cal_homeostasis"] == hom == jobs["cal_injure"] and jobs["cal_reconstruct"] == rec
-    assert CAL["screen"] and (hom, rec) == (106, 211)  # the plan the config header's measured time is for
+    assert CAL["screen"] and hom < sum(1 for _ in CAL["variants"]) * 3  # some variants share their homeostases
     assert jobs["cal_summary"] == 1 and jobs["cal_figure"] == 1
     assert "reconstruct" not in jobs and "homeostasis" not in jobs  # the main grid is not touched
     assert len(CAL["seeds"]) >= 3 and {"fig3_I", "fig3_II", "fig4_I", "fig4_II", "regular_Pf0", "moderate_I"} <= set(
@@ -55,12 +60,29 @@ def test_small_plan_screen_confirm_and_case_subsets(tmp_path):
 def test_variant_overrides_reach_the_right_commands(tmp_path):
     out = snakemake(ROOT, "-n", "-p", "--forceall", "--cores", "2", "calibration", *SMOKE,
                     _write(tmp_path, SMALL)).stdout
-    hom_b = [line for line in out.splitlines() if " homeostasis " in line and "calibration/b/" in line]
+    hom_b = [line for line in out.splitlines() if " homeostasis " in line
+             and "calibration/homeostasis/c1-2__cell_population_cap-never/" in line]
     assert hom_b and all("--set c1=2" in line and "--set cell_population_cap=never" in line for line in hom_b)
     assert all("--set domain_area=144" in line for line in hom_b)  # the main config's model: applies
     rec_b = [line for line in out.splitlines() if " reconstruct " in line and "calibration/b/" in line]
     assert rec_b and all("c1=" not in line and "--quantify" in line for line in rec_b)  # read from the file
     assert re.search(r"results/calibration/b/reconstruction/c1/seed~1\.h5", out)
+
+
+def test_variants_that_differ_after_the_cut_share_their_homeostasis(tmp_path):
+    """A homeostasis depends only on the overrides it reads: two variants that differ in a
+    reconstruction-stage override (P_f's reading of the diamonds) plan one homeostasis per tissue and
+    seed between them; a homeostasis-stage override (c1) gets its own."""
+    cal = dict(SMALL, variants={"a": {"set": {}}, "a_pf": {"set": {"diamond_links": "P_f"}},
+                                "b": {"set": {"c1": 2.0}}}, confirm=[])
+    jobs = planned_jobs(ROOT, "calibration", "--forceall", *SMOKE, _write(tmp_path, cal))
+    assert jobs["cal_reconstruct"] == 3 * 2 and jobs["cal_homeostasis"] == 2 * 2  # (a = a_pf, b) x 2 tissues
+    out = snakemake(ROOT, "-n", "-p", "--forceall", "--cores", "2", "calibration", *SMOKE, _write(tmp_path, cal)).stdout
+    assert "results/calibration/homeostasis/defaults/regular/seed~1.h5" in out
+    assert "results/calibration/homeostasis/c1-2/regular/seed~1.h5" in out
+    rec_pf = [line for line in out.splitlines() if " reconstruct " in line and "calibration/injured/defaults/" in line
+              and "calibration/a_pf/" in line]
+    assert rec_pf and all("--set diamond_links=P_f" in line for line in rec_pf)
 
 
 def test_adding_a_variant_plans_only_its_own_runs(tmp_path):
@@ -73,7 +95,10 @@ def test_adding_a_variant_plans_only_its_own_runs(tmp_path):
     after = outputs(more)
     assert before < after
     extra = after - before
-    assert extra and all(p.startswith("results/calibration/new_one/") for p in extra)
+    # the new variant's runs, and the homeostases of its own homeostasis-stage override
+    own = ("results/calibration/new_one/", "results/calibration/homeostasis/repel_linked-false/",
+           "results/calibration/injured/repel_linked-false/")
+    assert extra and all(p.startswith(own) for p in extra), sorted(extra)
 
 
 @pytest.mark.parametrize("bad, message", [

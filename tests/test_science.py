@@ -176,6 +176,55 @@ def test_after_the_cut_cells_return_and_grow(wound):
     assert np.all(last.R[: injured.n_cells] >= injured.R)
 
 
+# ====================================================================== the population rules
+@pytest.mark.parametrize("cap", ["always", "homeostasis", "never"])
+def test_the_cell_population_rules(cap):
+    """cell_population_cap: 'always' holds n_cells_target in both phases; 'homeostasis' holds it
+    before the cut only, after which nu_a(X) alone refills the tissue beyond it; 'never' is nu_a(X)
+    alone in both phases (measured at this size: 48 cells before the cut, n_cells_target 21)."""
+    params = Params(**SMALL, t_homeostasis=6.0, t_reconstruction=6.0, snapshot_every=0.0, snapshot_times=(),
+                    nu_f=0.25, P_f=0.2, cell_population_cap=cap)
+    hom = protocols.homeostasis(params, seed=1)
+    pre, injured = protocols.injure(hom.snapshots[-1], params)
+    rec = protocols.reconstruct(pre, injured, params, seed=1)
+    n_hom, n_rec = hom.timeseries["n_cells"], rec.timeseries["n_cells"]
+    target = params.n_cells_target
+    if cap == "never":
+        assert n_hom[-1] > 1.5 * target, n_hom[-1]
+    else:
+        assert n_hom.max() == n_hom[-1] == target, n_hom
+    assert injured.n_cells < pre.n_cells and n_rec[-1] > injured.n_cells
+    if cap == "always":
+        assert n_rec.max() == target, n_rec
+    elif cap == "homeostasis":
+        assert n_rec[-1] > target, n_rec  # measured 28
+
+
+def test_injury_signals_hold_births_down():
+    """nu_a(X) has the factor psi((1 - 2 rho_R/rho_s)/h_s): where the injury signals are dense no
+    cell is born. Signals fill one half of a fibre network (frozen: no transport, no death, no new
+    ones); after 3 t_ref of reconstruction no cell lies deeper than 1.5 PIC boxes inside that half,
+    while the other half has cells, and without the signals both halves do (measured 0 / 8, 9 / 9)."""
+    params = Params(**SMALL, cell_population_cap="never", nu_f=0.0, nu_R=0.0, nu_D=0.0, d0_sph=0.0,
+                    t_reconstruction=3.0, snapshot_every=0.0, snapshot_times=())
+    net = protocols.initial_network(params, seed=5)
+    L = params.box_length
+    margin = 1.5 * params.pic_spacing
+    counts = {}
+    for n_signals in (400, 0):
+        pre, injured = net.with_phase("homeostasis"), net.with_phase("injured")
+        rng = np.random.default_rng(1)
+        injured.Z = wrap_positions(np.stack([rng.uniform(-L / 2, 0.0, n_signals), rng.uniform(-L / 2, L / 2, n_signals)],
+                                            1), L)
+        last = protocols.reconstruct(pre, injured, params, seed=2).snapshots[-1]
+        assert last.n_signals == n_signals
+        x = wrap_positions(last.X, L)[:, 0]
+        counts[n_signals] = (int(((x < -margin) & (x > -L / 2 + margin)).sum()),
+                             int(((x > margin) & (x < L / 2 - margin)).sum()))
+    assert counts[400][0] == 0 and counts[400][1] >= 4, counts
+    assert counts[0][0] >= 4 and counts[0][1] >= 4, counts
+
+
 # ====================================================================== signals on a lattice
 def _lattice(phase: str, n_signals: int = 0, rng=None, blob=None) -> tuple[Tissue, Params]:
     """Side 12, 72 horizontal fibres (theta = 0) on a 6 x 12 lattice (spacing 2 in x, 1 in y: no

@@ -20,11 +20,28 @@ import math
 from dataclasses import dataclass, field, fields
 from typing import Any, Mapping
 
-__all__ = ["Params", "ParameterError", "parameter_table"]
+__all__ = ["Params", "ParameterError", "parameter_table", "DERIVED_COUNTS"]
 
 
 class ParameterError(ValueError):
     """Raised for an unknown parameter name or an invalid value (message names the key)."""
+
+
+#: Table 1's domain and counts: N_f fibres, N_a cells and N_Omega PIC boxes in |Omega| = 1300
+PAPER_AREA, PAPER_N_FIBERS, PAPER_N_CELLS, PAPER_N_OMEGA = 1300.0, 1600, 190, 1444
+#: the counts that follow domain_area when given as 0 (their default)
+DERIVED_COUNTS = ("n_fibers", "n_cells_target", "N_omega")
+
+
+def _paper_count(paper_count: int, area: float) -> int:
+    """round(paper_count * area / 1300), at least 1: the paper's density at this area."""
+    return max(1, int(round(paper_count * area / PAPER_AREA)))
+
+
+def _paper_boxes(area: float) -> int:
+    """n^2 PIC boxes of the paper's size (side sqrt(1300)/38 = 0.9488): n = round(side / 0.9488)."""
+    n = max(1, int(round(math.sqrt(area) / (math.sqrt(PAPER_AREA) / math.sqrt(PAPER_N_OMEGA)))))
+    return n * n
 
 
 def _p(default, desc, source="paper", reason="", symbol=""):
@@ -42,10 +59,12 @@ def _d(default, desc, reason, symbol=""):
 @dataclass(frozen=True)
 class Params:
     # ------------------------------------------------------------------ agents
-    n_cells_target: int = _p(190, "number of cells before injury (an outcome of homeostasis)", symbol="N_a")
+    n_cells_target: int = _p(0, "number of cells before injury (an outcome of homeostasis); 0: the paper's 190 "
+                             "per 1300 units of area, at any domain_area (190 at paper size)", symbol="N_a")
     R_max: float = _p(0.66, "maximal cell radius (30 um)", symbol="R_max")
     R_new: float = _p(0.1, "radius of a newly inseminated cell (~4 um)", symbol="R_new")
-    n_fibers: int = _p(1600, "number of fibre elements before injury", symbol="N_f")
+    n_fibers: int = _p(0, "number of fibre elements before injury; 0: the paper's 1600 per 1300 units of area, "
+                       "at any domain_area (1600 at paper size)", symbol="N_f")
     L_f: float = _p(1.2, "fibre element length (60 um)", symbol="L_f")
     # ------------------------------------------------------ mechanical interactions
     d0: float = _p(0.4, "fibre width: orthogonal repulsion reach (20 um)", symbol="d_0")
@@ -252,7 +271,9 @@ class Params:
                                "of the step's transport")
     # ------------------------------------------------------------------ numerics
     domain_area: float = _p(1300.0, "area of the periodic square domain (2.6 mm^2)", symbol="|Omega|")
-    N_omega: int = _p(1444, "number of PIC boxes (and sample points per step)", symbol="N_Omega")
+    N_omega: int = _p(0, "number of PIC boxes (and sample points per step); 0: boxes of the paper's size "
+                      "(|Omega|/N_Omega = 1300/1444) at any domain_area, n x n with n = round(side / 0.9488) "
+                      "(1444 at paper size)", symbol="N_Omega")
     dt: float = _d(0.05, "time step (t_ref)",
                    "not in the paper; chosen by the dt vs dt/2 sensitivity check in docs/model.md",
                    symbol="Delta t")
@@ -299,6 +320,20 @@ class Params:
 
     # ------------------------------------------------------------ validation
     def __post_init__(self):
+        # the counts of Table 1 are densities of its 1300-unit domain: 0 (the default) derives them for
+        # this domain_area, so that a smaller or larger tissue keeps the paper's densities and PIC
+        # resolution (at paper size: exactly 1600, 190 and 1444). The names derived are remembered, so
+        # that replace(domain_area=...) derives them again.
+        auto = []
+        if isinstance(self.domain_area, (int, float)) and not isinstance(self.domain_area, bool) \
+                and self.domain_area > 0:
+            for name, value in (("n_fibers", _paper_count(PAPER_N_FIBERS, self.domain_area)),
+                                ("n_cells_target", _paper_count(PAPER_N_CELLS, self.domain_area)),
+                                ("N_omega", _paper_boxes(self.domain_area))):
+                if getattr(self, name) == 0 and not isinstance(getattr(self, name), bool):
+                    object.__setattr__(self, name, value)
+                    auto.append(name)
+        object.__setattr__(self, "_derived", frozenset(auto))
         for f in fields(self):
             v = getattr(self, f.name)
             if f.type in ("float", float) and isinstance(v, bool):
@@ -491,7 +526,17 @@ class Params:
         return cls(**clean)
 
     def replace(self, **changes) -> "Params":
-        return Params.from_dict({**self.to_dict(), **changes})
+        """A copy with ``changes``; counts derived from domain_area (:data:`DERIVED_COUNTS` left at 0)
+        are derived again for the new domain_area unless given."""
+        base = self.to_dict()
+        for name in getattr(self, "_derived", ()):
+            base[name] = 0
+        return Params.from_dict({**base, **changes})
+
+    @property
+    def derived_counts(self) -> frozenset:
+        """The names among :data:`DERIVED_COUNTS` that were derived from domain_area (given as 0)."""
+        return self._derived
 
     @classmethod
     def from_json(cls, text: str) -> "Params":

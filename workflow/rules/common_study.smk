@@ -91,7 +91,11 @@ def _cal_overrides(variant):
 
 
 def _hom_overrides(variant):
-    return {k: v for k, v in sorted(_cal_overrides(variant).items()) if Params.stage_of(k) in ("homeostasis", "output")}
+    """The variant's own overrides (base: and set:) that its homeostasis reads; the main config's model:
+    applies to every variant alike, so it does not name the directory (a change of it reruns the jobs
+    through their params)."""
+    own = {**(CAL.get("base", {}) or {}), **(CAL_VARIANTS[variant].get("set") or {})}
+    return {k: v for k, v in sorted(own.items()) if Params.stage_of(k) in ("homeostasis", "output")}
 
 
 def _fmt_set(v):
