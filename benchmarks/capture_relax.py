@@ -71,8 +71,8 @@ def main(argv=None) -> int:
         return out, info
 
     mechanics.relax = wrapped
-    args = ["reconstruct", a.injured, "--nu-f", a.nu_f, "--P-f", a.P_f, "--nu-D", a.nu_D, "--seed", a.seed,
-            "-o", a.output + ".run.h5"]
+    args = ["reconstruct", a.injured, "--fibre-freq", a.nu_f, "--new-link-prob", a.P_f, "--signal-death-freq", a.nu_D,
+            "--seed", a.seed, "-o", a.output + ".run.h5"]
     for s in a.set:
         args += ["--set", s]
     cli_main(args)

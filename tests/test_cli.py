@@ -1,6 +1,8 @@
 """The command line: init -> relax -> info, homeostasis -> injure -> reconstruct -> quantify on a
-small domain, one-line errors, and bit-identical reruns."""
+small domain, one-line errors, bit-identical reruns, and the conventions of the interface (option
+names, old spellings, defaults in the help, --quiet, internal commands, exit codes)."""
 
+import argparse
 import subprocess
 import sys
 from pathlib import Path
@@ -12,7 +14,8 @@ import pytest
 from conftest import independent_violations
 
 from ecmfate import io
-from ecmfate.cli import main
+from ecmfate.cli import EXIT_BAD_INPUT, EXIT_CODES, INTERNAL_COMMANDS, OLD_SPELLINGS, build_parser, main
+from ecmfate.params import Params
 
 SMALL = ["--set", "domain_area=144", "--set", "n_fibers=177", "--set", "N_omega=144",
          "--set", "n_cells_target=21", "--set", "t_homeostasis=1.0", "--set", "t_reconstruction=0.5",
@@ -65,15 +68,16 @@ def test_relax_lbfgs_reaches_the_residual_it_reports(tmp_path):
 
 def test_protocol_commands_and_determinism(tmp_path):
     h, i = tmp_path / "hom.h5", tmp_path / "inj.h5"
-    assert main(["homeostasis", "--chi-l", "0.35", "--nu-d", "0.1", "--seed", "2", *SMALL, "-o", str(h)]) == 0
+    assert main(["homeostasis", "--link-fraction", "0.35", "--unlinking-freq", "0.1", "--seed", "2", *SMALL,
+                 "-o", str(h)]) == 0
     assert main(["injure", str(h), "-o", str(i)]) == 0
     inj = io.read_run(i)
     assert [s.phase for s in inj.snapshots] == ["homeostasis", "injured"]
     outs = []
     for name in ("r1.h5", "r2.h5"):
         r = tmp_path / name
-        assert main(["reconstruct", str(i), "--nu-f", "2", "--P-f", "0.5", "--nu-D", "1", "--seed", "5",
-                     "-o", str(r)]) == 0
+        assert main(["reconstruct", str(i), "--fibre-freq", "2", "--new-link-prob", "0.5", "--signal-death-freq", "1",
+                     "--seed", "5", "-o", str(r)]) == 0
         outs.append(r)
     r1, r2 = io.read_run(outs[0]), io.read_run(outs[1])
     assert r1.snapshots[0].phase == "homeostasis" and r1.snapshots[1].phase == "injured"
@@ -104,13 +108,105 @@ def test_protocol_commands_and_determinism(tmp_path):
 ])
 def test_errors_are_one_line(tmp_path, args, msg):
     rc, out, err = run_cli(*args)
-    assert rc != 0 and msg in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert rc == EXIT_BAD_INPUT and msg in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
     assert not (Path.cwd() / "x.h5").exists()
 
 
 def test_reconstruct_refuses_uninjured_input(tmp_path):
     h = tmp_path / "hom.h5"
     assert main(["init", "--seed", "1", *SMALL, "-o", str(h)]) == 0
-    rc, out, err = run_cli("reconstruct", h, "--nu-f", "1", "--P-f", "0.1", "--nu-D", "0.5", "--seed", "1",
-                           "-o", tmp_path / "r.h5")
+    rc, out, err = run_cli("reconstruct", h, "--fibre-freq", "1", "--new-link-prob", "0.1",
+                           "--signal-death-freq", "0.5", "--seed", "1", "-o", tmp_path / "r.h5")
     assert rc != 0 and "injure" in err and not (tmp_path / "r.h5").exists()
+
+
+# ------------------------------------------------------------ conventions of the interface
+def _commands(parser=None) -> dict[str, argparse.ArgumentParser]:
+    parser = parser or build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    return dict(sub.choices)
+
+
+def _visible(p: argparse.ArgumentParser):
+    return [a for a in p._actions if a.help is not argparse.SUPPRESS and a.option_strings]
+
+
+def test_long_options_are_lower_case_and_never_differ_only_by_case():
+    for name, p in _commands().items():
+        shown = [o for a in _visible(p) for o in a.option_strings if o.startswith("--")]
+        assert all(o == o.lower() for o in shown), (name, shown)
+        every = [o for a in p._actions for o in a.option_strings]
+        lowered = [o.lower() for o in every]
+        assert len(set(lowered)) == len(lowered), (name, every)  # hidden aliases included
+
+
+@pytest.mark.parametrize("old, new", sorted(OLD_SPELLINGS.items()))
+def test_old_spellings_are_hidden_aliases_of_the_new_names(old, new):
+    name = "homeostasis" if new in ("--link-fraction", "--unlinking-freq") else "reconstruct"
+    p = _commands()[name]
+    required = ["--seed", "1", "-o", "x.h5"] + (["in.h5"] if name == "reconstruct" else [])
+    a, b = p.parse_args([new, "0.3", *required]), p.parse_args([old, "0.3", *required])
+    assert vars(a) == vars(b)
+    dest = next(x.dest for x in p._actions if new in x.option_strings)
+    assert getattr(a, dest) == 0.3 and dest in Params.__dataclass_fields__
+    text = p.format_help()
+    assert new in text and old not in text
+
+
+def test_help_states_every_default():
+    """Every option that takes a value and is not required says its default: automatically when it has
+    one ("(default: X)"), in words when its default comes from elsewhere (the input file, Params)."""
+    for name, p in _commands().items():
+        fmt = p._get_formatter()
+        for a in _visible(p):
+            if a.nargs == 0 or a.required or a.dest in ("help", "set"):
+                continue
+            assert "default" in fmt._expand_help(a), (name, a.option_strings)
+    helps = {name: " ".join(p.format_help().split()) for name, p in _commands().items()}
+    assert f"(default: {Params().chi_l:g};" in helps["homeostasis"]
+    assert f"(default: {Params().nu_d:g};" in helps["homeostasis"]
+    assert helps["reconstruct"].count("(default: the value stored in") == 3
+    assert "(default: config/config.yaml)" in helps["check-config"]
+
+
+def test_quiet_silences_progress_and_summary_lines(tmp_path, capsys):
+    h, i, r = tmp_path / "h.h5", tmp_path / "i.h5", tmp_path / "r.h5"
+    assert main(["homeostasis", "--seed", "1", *SMALL, "-o", str(h)]) == 0
+    out = capsys.readouterr()
+    assert "[homeostasis] finished" in out.err
+    assert main(["homeostasis", "--seed", "1", *SMALL, "-q", "-o", str(tmp_path / "h2.h5")]) == 0
+    assert capsys.readouterr() == ("", "")
+    assert main(["injure", str(h), "-o", str(i)]) == 0
+    assert main(["reconstruct", str(i), "--seed", "1", "--quiet", "-o", str(r)]) == 0
+    assert capsys.readouterr() == ("", "")
+    assert main(["relax", str(i), "--quiet", "-o", str(tmp_path / "x.h5")]) == 0
+    assert capsys.readouterr() == ("", "")
+    assert main(["relax", str(i), "-o", str(tmp_path / "y.h5")]) == 0
+    assert "relaxed (" in capsys.readouterr().out
+    # the quiet run is the same run
+    assert io.read_run(h).snapshots[-1].identical_to(io.read_run(tmp_path / "h2.h5").snapshots[-1])
+
+
+def test_internal_commands_are_not_listed_among_the_user_commands_but_run():
+    text = build_parser().format_help()
+    listing, epilog = text.split("exit status:")
+    for name in INTERNAL_COMMANDS:
+        assert name in _commands()
+        assert not any(line.split()[:1] == [name] for line in listing.splitlines()), name
+        assert name in epilog.split("internal commands")[1]
+        rc, out, err = run_cli(name, "--help")
+        assert rc == 0 and "Internal:" in out
+    assert "    reconstruct" in listing
+
+
+def test_exit_codes_are_listed_in_the_top_level_help_and_match_the_code(tmp_path):
+    text = build_parser().format_help()
+    assert "exit status:" in text
+    lines = text.split("exit status:")[1].splitlines()
+    for code, meaning in EXIT_CODES.items():
+        assert any(line.startswith(f"  {code} ") and meaning.split()[0] in line for line in lines), code
+    assert "snakemake" in text and "check-config" in text
+    # usage errors (argparse) and bad input (ours) share one code, the one the help gives
+    assert EXIT_CODES[EXIT_BAD_INPUT].startswith("bad input")
+    assert run_cli("reconstruct")[0] == EXIT_BAD_INPUT
+    assert run_cli("check-config", tmp_path / "missing.yaml")[0] == EXIT_BAD_INPUT

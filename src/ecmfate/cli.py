@@ -1,13 +1,18 @@
 """Command-line interface: ``ecmfate <command> ...``.
 
 Every command takes ``--set NAME=VALUE`` (repeatable) to override a parameter. Errors are
-reported as one line on stderr with a non-zero exit status (docs/reliability.md):
+reported as one line on stderr with a non-zero exit status (:data:`EXIT_CODES`, listed in
+``ecmfate --help``; docs/reliability.md):
 
-* 2: bad input (parameters, files, output folder, config), checked before any simulation work;
+* 2: bad input (usage, parameters, files, output folder, config), checked before any simulation work;
 * 3: a numerical failure (constraints not met, NaN/inf energy), naming the simulated time;
 * 130: interrupted.
 
 No output file is written unless the command succeeded (files appear atomically).
+
+Option names are the paper's words, lower case (``--unlinking-freq`` for nu_d, ``--signal-death-freq``
+for nu_D*, which differed only by case as ``--nu-d`` / ``--nu-D``); the symbol spellings of earlier
+versions still work but are not listed (:data:`OLD_SPELLINGS`).
 """
 
 from __future__ import annotations
@@ -16,11 +21,59 @@ import argparse
 import sys
 from pathlib import Path
 
-__all__ = ["main"]
+__all__ = ["main", "build_parser", "EXIT_CODES", "OLD_SPELLINGS", "INTERNAL_COMMANDS"]
+
+EXIT_OK, EXIT_BAD_INPUT, EXIT_NUMERICAL, EXIT_INTERRUPTED = 0, 2, 3, 130
+#: every exit status of ``ecmfate``, with its meaning (the top-level help lists them)
+EXIT_CODES = {
+    EXIT_OK: "success",
+    1: "an unexpected error, i.e. a bug (Python prints a traceback; please report it)",
+    EXIT_BAD_INPUT: "bad input: usage, parameters, input files, output path or config (check-config); "
+                    "found before any simulation work",
+    EXIT_NUMERICAL: "a numerical failure (constraints not met, NaN/inf energy), naming the simulated time",
+    EXIT_INTERRUPTED: "interrupted (Ctrl-C)",
+}
+#: the option spellings of earlier versions, kept as hidden aliases: old -> new
+OLD_SPELLINGS = {"--chi-l": "--link-fraction", "--nu-d": "--unlinking-freq", "--nu-f": "--fibre-freq",
+                 "--P-f": "--new-link-prob", "--nu-D": "--signal-death-freq"}
+#: commands for the workflow and the maintainers, not listed among the user commands
+INTERNAL_COMMANDS = {
+    "warmup": "compile and cache every numba kernel (the workflow runs it once before its parallel jobs)",
+}
 
 
 class CLIError(Exception):
     """An error reported to the user as one line."""
+
+
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Keeps the line breaks of descriptions and epilogs, and ends the help of every option that
+    has a default value with "(default: VALUE)". Options whose default is None or a flag's False
+    state their default in words in their own help (the tests check that every one does)."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        d = action.default
+        if ("default" in text or d is None or d is argparse.SUPPRESS or isinstance(d, bool)
+                or (isinstance(d, list) and not d) or not action.option_strings):
+            return text
+        return text + " (default: %(default)s)"
+
+
+def _param_default(name: str):
+    """The default of a ``Params`` field (Table 1 or the project's documented choice)."""
+    from dataclasses import fields
+
+    from .params import Params
+
+    return next(f.default for f in fields(Params) if f.name == name)
+
+
+def _add_value(p: argparse.ArgumentParser, new: str, dest: str, help: str, metavar: str) -> None:
+    """A float option under its paper-vocabulary name, and its old symbol spelling as a hidden alias."""
+    p.add_argument(new, type=float, dest=dest, metavar=metavar, help=help)
+    old = next(o for o, n in OLD_SPELLINGS.items() if n == new)
+    p.add_argument(old, type=float, dest=dest, help=argparse.SUPPRESS)
 
 
 def _overrides(pairs: list[str] | None) -> dict[str, str]:
@@ -42,13 +95,17 @@ def _params(base=None, sets=None, **named):
     return Params.from_dict(values)
 
 
-def _add_common(p: argparse.ArgumentParser, output=True, seed=False):
+def _add_common(p: argparse.ArgumentParser, output=True, seed=False, quiet=False):
     p.add_argument("--set", action="append", metavar="NAME=VALUE", default=[],
-                   help="override a model parameter (repeatable), e.g. --set dt=0.02")
+                   help="override a model parameter (repeatable), e.g. --set dt=0.02; any field of "
+                        "ecmfate.params.Params (docs/model.md)")
     if output:
-        p.add_argument("-o", "--output", required=True, type=Path, help="output HDF5 file")
+        p.add_argument("-o", "--output", required=True, type=Path, help="output HDF5 file (required)")
     if seed:
-        p.add_argument("--seed", type=int, required=True, help="root random seed (non-negative integer)")
+        p.add_argument("--seed", type=int, required=True, help="root random seed, a non-negative integer (required)")
+    if quiet:
+        p.add_argument("-q", "--quiet", action="store_true",
+                       help="print no progress or summary lines (errors are still reported on stderr)")
 
 
 def _check_steps(params, duration_name: str) -> None:
@@ -87,6 +144,8 @@ def _cmd_relax(args):
         raise _numerical("relax", tissue.t, exc) from None
     io.write_run(args.output, params, [relaxed], protocols.timeseries_of([relaxed], params, relax_infos=[info]),
                  io.provenance(seed=None, source=str(args.input)))
+    if args.quiet:
+        return
     if params.solver_method == "lbfgs" or params.solver_energy_rtol == 0.0:
         stop = f"stops at KKT residual <= {params.solver_residual_rtol:g}"
     else:
@@ -124,7 +183,7 @@ def _cmd_homeostasis(args):
     _check_steps(params, "t_homeostasis")
     io.check_writable(args.output)
     try:
-        run = protocols.homeostasis(params, args.seed, progress=True)
+        run = protocols.homeostasis(params, args.seed, progress=not args.quiet)
     except RelaxError as exc:  # the relaxation of the initial network, before the time loop
         raise _numerical("homeostasis (relaxation of the initial network)", 0.0, exc) from None
     io.write_run(args.output, params, run.snapshots, run.timeseries, io.provenance(seed=args.seed))
@@ -151,7 +210,7 @@ def _cmd_reconstruct(args):
     io.check_writable(args.output)
     if args.quantify is not None:
         io.check_writable(args.quantify)
-    run = protocols.reconstruct(pre, tissue, params, args.seed, progress=True)
+    run = protocols.reconstruct(pre, tissue, params, args.seed, progress=not args.quiet)
     io.write_run(args.output, params, run.snapshots, run.timeseries,
                  io.provenance(seed=args.seed, source=str(args.input)))
     if args.quantify is not None:
@@ -224,73 +283,118 @@ def _cmd_check_config(args):
     print(f"ecmfate check-config: {', '.join(map(str, files))}: ok")
 
 
+def _epilog() -> str:
+    import textwrap
+
+    def table(rows, width):
+        return "\n".join(textwrap.fill(text, 96, initial_indent=f"  {key:<{width}s} ",
+                                        subsequent_indent=" " * (width + 3)) for key, text in rows)
+
+    codes = table(((str(c), t) for c, t in EXIT_CODES.items()), 4)
+    internal = table(INTERNAL_COMMANDS.items(), 12)
+    return f"""\
+exit status:
+{codes}
+  The workflow (snakemake) exits 2 for a config that ecmfate's checks refuse, as check-config
+  does, and 1 for everything else: Snakemake's own config errors (YAML syntax, a missing
+  --configfile) and failed jobs (the job's log holds ecmfate's one-line message).
+
+internal commands (not for everyday use; each has --help):
+{internal}
+
+Example: ecmfate homeostasis --link-fraction 0.1 --unlinking-freq 1e-3 --seed 1 -o hom.h5
+The model, every parameter and its source: docs/model.md. Peurichard et al., J. Theor. Biol. 469
+(2019) 127-136, doi:10.1016/j.jtbi.2019.02.017."""
+
+
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
     parser = argparse.ArgumentParser(prog="ecmfate", description="Individual-based model of adipose tissue repair "
-                                     "(Peurichard et al. 2019).")
+                                     "(Peurichard et al. 2019).", epilog=_epilog(), formatter_class=_HelpFormatter)
     parser.add_argument("--version", action="version", version=f"ecmfate {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    p = sub.add_parser("init", help="write the initial random fibre network")
+    def command(name, help, **kw):
+        return sub.add_parser(name, help=help, description=help[0].upper() + help[1:] + ".",
+                              formatter_class=_HelpFormatter, **kw)
+
+    def internal(name):
+        # no help= : argparse leaves the command out of the list of commands (the epilog names it)
+        return sub.add_parser(name, description=f"Internal: {INTERNAL_COMMANDS[name]}.", formatter_class=_HelpFormatter)
+
+    p = command("init", "write the initial random fibre network")
     _add_common(p, seed=True)
     p.set_defaults(func=_cmd_init)
 
-    p = sub.add_parser("relax", help="relax the last snapshot of a file to its constrained energy minimum")
+    p = command("relax", "relax the last snapshot of a file to its constrained energy minimum")
     p.add_argument("input", type=Path)
-    _add_common(p)
+    _add_common(p, quiet=True)
     p.set_defaults(func=_cmd_relax)
 
-    p = sub.add_parser("info", help="summarise a file")
+    p = command("info", "summarise a file")
     p.add_argument("input", type=Path)
     p.add_argument("--set", action="append", default=[], help=argparse.SUPPRESS)
     p.set_defaults(func=_cmd_info)
 
-    p = sub.add_parser("homeostasis", help="grow a tissue at equilibrium from the initial network")
-    p.add_argument("--chi-l", type=float, dest="chi_l", help="link fraction chi_l")
-    p.add_argument("--nu-d", type=float, dest="nu_d", help="unlinking frequency nu_d")
-    _add_common(p, seed=True)
+    p = command("homeostasis", "grow a tissue at equilibrium from the initial network")
+    _add_value(p, "--link-fraction", "chi_l", metavar="FRACTION",
+               help=f"fraction of linked fibres chi_l (default: {_param_default('chi_l'):g}; the paper's "
+                    "tissues: 0.1 regular, 0.35 moderate and dynamic)")
+    _add_value(p, "--unlinking-freq", "nu_d", metavar="FREQ",
+               help=f"unlinking frequency nu_d of a linked pair, per t_ref (default: {_param_default('nu_d'):g}; "
+                    "the paper's tissues: 1e-3 regular, 1e-2 moderate, 1e-1 dynamic)")
+    _add_common(p, seed=True, quiet=True)
     p.set_defaults(func=_cmd_homeostasis)
 
-    p = sub.add_parser("injure", help="remove the central band |x| <= x_max/2 of the last snapshot")
+    p = command("injure", "remove the central band |x| <= x_max/2 of the last snapshot")
     p.add_argument("input", type=Path)
     _add_common(p)
     p.set_defaults(func=_cmd_injure)
 
-    p = sub.add_parser("reconstruct", help="run the repair phase from an injured tissue")
+    p = command("reconstruct", "run the repair phase from an injured tissue")
     p.add_argument("input", type=Path, help="file written by 'ecmfate injure'")
-    p.add_argument("--nu-f", type=float, dest="nu_f", help="fibre insemination frequency nu_f*")
-    p.add_argument("--P-f", type=float, dest="P_f", help="linking probability of new fibres P_f")
-    p.add_argument("--nu-D", type=float, dest="nu_D", help="signal death frequency nu_D*")
+    _add_value(p, "--fibre-freq", "nu_f", metavar="FREQ",
+               help="fibre insemination frequency nu_f* after the injury (default: the value stored in "
+                    f"the input file: {_param_default('nu_f'):g} unless set when it was made)")
+    _add_value(p, "--new-link-prob", "P_f", metavar="PROB",
+               help="linking probability P_f of the new fibres' crossings (default: the value stored "
+                    f"in the input file: {_param_default('P_f'):g} unless set when it was made)")
+    _add_value(p, "--signal-death-freq", "nu_D", metavar="FREQ",
+               help="death frequency nu_D* of the injury-signalling particles (default: the value "
+                    f"stored in the input file: {_param_default('nu_D'):g} unless set when it was made)")
     p.add_argument("--quantify", type=Path, default=None, metavar="CSV",
-                   help="also write the quantifiers of every snapshot (as 'ecmfate quantify' would) to CSV")
-    _add_common(p, seed=True)
+                   help="also write the quantifiers of every snapshot (as 'ecmfate quantify' would) to CSV "
+                        "(default: not written)")
+    _add_common(p, seed=True, quiet=True)
     p.set_defaults(func=_cmd_reconstruct)
 
-    p = sub.add_parser("warmup", help="compile and cache every numba kernel (run once before parallel jobs)")
-    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help=argparse.SUPPRESS)
-    p.set_defaults(func=_cmd_warmup)
-
-    p = sub.add_parser("quantify", help="structural quantifiers of every snapshot, as CSV")
+    p = command("quantify", "structural quantifiers of every snapshot, as CSV")
     p.add_argument("input", type=Path)
-    p.add_argument("-o", "--output", required=True, type=Path, help="output CSV file")
-    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="override a parameter")
+    p.add_argument("-o", "--output", required=True, type=Path, help="output CSV file (required)")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                   help="override a parameter (repeatable)")
     p.set_defaults(func=_cmd_quantify)
 
-    p = sub.add_parser("diagnose", help="diagnostic figure of a run: wound and intact bands over time, "
-                       "nu_a(X) and its factors at the end of the homeostasis")
+    p = command("diagnose", "diagnostic figure of a run: wound and intact bands over time, "
+                "nu_a(X) and its factors at the end of the homeostasis")
     p.add_argument("input", type=Path, help="a homeostasis or reconstruction file")
-    p.add_argument("-o", "--output", required=True, type=Path, help="output figure (.png, .pdf or .svg)")
+    p.add_argument("-o", "--output", required=True, type=Path, help="output figure: .png, .pdf or .svg (required)")
     p.add_argument("--title", default="", help="figure title (default: the input path)")
-    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="override a parameter")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                   help="override a parameter (repeatable)")
     p.set_defaults(func=_cmd_diagnose)
 
-    p = sub.add_parser("check-config", help="check workflow config files (file and line for every problem)")
+    p = command("check-config", "check workflow config files (file and line for every problem)")
     p.add_argument("files", nargs="*", type=Path,
                    help="config files in --configfile order (default: config/config.yaml)")
     p.add_argument("--schema", type=Path, default=None,
                    help="JSON schema (default: workflow/schemas/config.schema.yaml of this checkout)")
     p.set_defaults(func=_cmd_check_config, set=[])
+
+    p = internal("warmup")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help=argparse.SUPPRESS)
+    p.set_defaults(func=_cmd_warmup)
     return parser
 
 
@@ -305,14 +409,14 @@ def main(argv: list[str] | None = None) -> int:
         args.func(args)
     except (CLIError, ParameterError, FileFormatError, ConfigError, OSError, ValueError) as exc:
         print(f"ecmfate {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
     except RuntimeError as exc:  # RelaxError and other numerical failures
         print(f"ecmfate {args.command}: error: {exc}", file=sys.stderr)
-        return 3
+        return EXIT_NUMERICAL
     except KeyboardInterrupt:
         print(f"ecmfate {args.command}: interrupted; no output written", file=sys.stderr)
-        return 130
-    return 0
+        return EXIT_INTERRUPTED
+    return EXIT_OK
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -28,8 +28,9 @@ except ConfigError as _exc:
     # one line naming the key (and the file and line that set it), no traceback; nothing has
     # been scheduled yet. YAML syntax errors and missing --configfile files are caught by
     # Snakemake before this code runs (docs/reliability.md; `ecmfate check-config` names them).
+    # exit status 2, as `ecmfate check-config` gives for the same config (ecmfate --help lists the codes)
     print(f"ecmfate: invalid config: {locate(_exc, _config_files())}", file=sys.stderr)
-    sys.exit(1)
+    sys.exit(2)
 validate(config, "../schemas/config.schema.yaml")  # also fills the schema's defaults
 
 # --------------------------------------------------------------------------- the grid
