@@ -1,5 +1,5 @@
-"""The claims report (issue 14) on hand-made upsilon tables, and the one outcome rule it shares
-with the phase figure."""
+"""The claims report on hand-made upsilon tables, the one outcome rule it shares with the phase
+figure, and the claims' quotes against the paper's sentences kept in tests/data."""
 
 import itertools
 from pathlib import Path
@@ -11,7 +11,8 @@ from ecmfate import claims, outcomes
 from ecmfate.plotting import upsilon as upsilon_plot
 from ecmfate.tables import UPSILON_COLUMNS
 
-PAPER = Path("/work/shared/paper/injury-paper.tex")
+#: the sentences of the paper that the claims quote, verbatim from its LaTeX source (header of the file)
+SENTENCES = Path(__file__).resolve().parent / "data" / "paper_claim_sentences.tsv"
 NU_D = {"regular": 1e-3, "moderate": 1e-2, "dynamic": 1e-1}
 CHI = {"regular": 0.1, "moderate": 0.35, "dynamic": 0.35}
 NU_F = (0.25, 1.0, 2.0)
@@ -85,11 +86,23 @@ def test_claims_table_columns_quotes_and_numbers():
     assert "hold" in md and "Outcome rule" in md
 
 
-@pytest.mark.skipif(not PAPER.is_file(), reason="the paper's source is not in this checkout")
-def test_every_quote_is_a_sentence_of_the_paper():
-    tex = PAPER.read_text()
-    missing = [c.id for c in claims.CLAIMS if c.quote not in tex]
-    assert not missing
+def paper_sentences() -> dict[str, str]:
+    """sentence -> the paper's section ("Results 3.1" ... "Discussion"), from tests/data."""
+    rows = [line.split("\t") for line in SENTENCES.read_text().splitlines() if line and not line.startswith("#")]
+    assert rows[0] == ["section", "line", "sentence"] and all(len(r) == 3 for r in rows)
+    return {sentence: section for section, _, sentence in rows[1:]}
+
+
+def test_every_quote_is_a_sentence_of_the_paper_in_its_section():
+    sentences = paper_sentences()
+    assert len(sentences) >= 20
+    missing = [c.id for c in claims.CLAIMS if c.quote not in sentences]
+    assert not missing, missing
+    wrong = [(c.id, c.section, sentences[c.quote]) for c in claims.CLAIMS
+             if not c.section.startswith(sentences[c.quote])]
+    assert not wrong, wrong
+    unused = set(sentences) - {c.quote for c in claims.CLAIMS}
+    assert not unused, unused
 
 
 def test_a_scar_in_the_dynamic_tissue_breaks_the_no_scar_claims():
@@ -118,7 +131,8 @@ def test_scar_below_a_regeneration_breaks_the_threshold_claim():
 
 
 def test_today_s_reproduction_fails_the_regeneration_claims():
-    """Measured on main (issue 14): Upsilon > 2 everywhere in the wound, few cells."""
+    """As measured on the paper grid when the claims report was written: Upsilon > 2 everywhere in
+    the wound, few cells."""
     def nothing_regenerates(tissue, nu_f, P_f):
         o = paper_outcome(tissue, nu_f, P_f)
         return "unstructured" if o == "regeneration" else o
