@@ -237,8 +237,9 @@ def test_config_file_errors_refused_and_located_by_check_config(tmp_path, name, 
 
 
 def test_check_config_accepts_shipped_configs_and_locates_keys(tmp_path):
-    rc, out, err = run_cli("check-config", "config/config.yaml", "config/smoke.yaml", cwd=ROOT)
-    assert rc == 0 and "ok" in out, err
+    for shipped in ("config/smoke.yaml", "config/quick.yaml"):
+        rc, out, err = run_cli("check-config", "config/config.yaml", shipped, cwd=ROOT)
+        assert rc == 0 and "ok" in out, (shipped, err)
     (tmp_path / "x.yaml").write_text("seeds: [1]\nmodel:\n  dt: 0.05\n  nu_ff: 2\n")
     rc, out, err = run_cli("check-config", ROOT / "config/config.yaml", tmp_path / "x.yaml", cwd=ROOT)
     one_line_error(rc, err, "model.nu_ff", "x.yaml, line 4]")

@@ -46,6 +46,19 @@ def test_paper_config_dag():
     assert jobs["video"] == 4
 
 
+def test_quick_config_is_the_paper_config_with_one_seed():
+    """config/quick.yaml (the README's quick look) is config/config.yaml with seeds [1]: the same
+    grid, figures and model, so its runs are the full study's seed-1 runs."""
+    import yaml
+
+    paper = yaml.safe_load((ROOT / "config" / "config.yaml").read_text())
+    quick = yaml.safe_load((ROOT / "config" / "quick.yaml").read_text())
+    assert quick.pop("seeds") == [1] and paper.pop("seeds") == [1, 2, 3]
+    assert quick == paper
+    jobs = planned_jobs(ROOT, "--configfile", "config/quick.yaml", "--forceall")
+    assert jobs["reconstruct"] == 3 * 3 * 6 * 2 and jobs["homeostasis"] == 3
+
+
 def test_video_runs_are_grid_runs_with_more_snapshots():
     """A video's grid point keeps a snapshot every video_snapshot_every t_ref (an output-only
     setting), the other grid points do not; no extra simulation runs for the videos."""
