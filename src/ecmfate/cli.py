@@ -39,6 +39,8 @@ OLD_SPELLINGS = {"--chi-l": "--link-fraction", "--nu-d": "--unlinking-freq", "--
 #: commands for the workflow and the maintainers, not listed among the user commands
 INTERNAL_COMMANDS = {
     "warmup": "compile and cache every numba kernel (the workflow runs it once before its parallel jobs)",
+    "record-run": "after a finished run, keep its claims table in docs/last-run/ and rewrite the README's "
+                  "\"Does it reproduce the paper?\" section from it (`make record-run`; run from the repository root)",
 }
 
 
@@ -307,7 +309,22 @@ The model, every parameter and its source: docs/model.md. Peurichard et al., J. 
 (2019) 127-136, doi:10.1016/j.jtbi.2019.02.017."""
 
 
+def _cmd_record_run(args):
+    from . import reproduction
+
+    configs = args.config or [Path("config/config.yaml")]
+    record = reproduction.record_run(args.results, args.record, args.readme, configs, args.paper_config,
+                                     wall_seconds=args.wall_seconds, note=args.note, readme_only=args.readme_only)
+    c = reproduction.claim_counts(record.claims)
+    what = "rewrote" if args.readme_only else f"recorded the run in {args.record} and rewrote"
+    study = "the paper's study" if record.meta["paper_study"] else "not the paper's study"
+    print(f"ecmfate record-run: {what} the section of {args.readme}: {c['holds']} hold, {c['fails']} fail, "
+          f"{c['untestable']} untestable ({study})")
+
+
 def build_parser() -> argparse.ArgumentParser:
+    import textwrap
+
     from . import __version__
 
     parser = argparse.ArgumentParser(prog="ecmfate", description="Individual-based model of adipose tissue repair "
@@ -316,12 +333,13 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     def command(name, help, **kw):
-        return sub.add_parser(name, help=help, description=help[0].upper() + help[1:] + ".",
+        return sub.add_parser(name, help=help, description=textwrap.fill(help[0].upper() + help[1:] + ".", 96),
                               formatter_class=_HelpFormatter, **kw)
 
     def internal(name):
         # no help= : argparse leaves the command out of the list of commands (the epilog names it)
-        return sub.add_parser(name, description=f"Internal: {INTERNAL_COMMANDS[name]}.", formatter_class=_HelpFormatter)
+        return sub.add_parser(name, description=textwrap.fill(f"Internal: {INTERNAL_COMMANDS[name]}.", 96),
+                              formatter_class=_HelpFormatter)
 
     p = command("init", "write the initial random fibre network")
     _add_common(p, seed=True)
@@ -395,6 +413,23 @@ def build_parser() -> argparse.ArgumentParser:
     p = internal("warmup")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help=argparse.SUPPRESS)
     p.set_defaults(func=_cmd_warmup)
+
+    p = internal("record-run")
+    p.add_argument("--config", nargs="+", type=Path, metavar="FILE",
+                   help="the config files the run used, in --configfile order (default: config/config.yaml)")
+    p.add_argument("--results", type=Path, metavar="DIR", default=Path("results"), help="the run's results folder")
+    p.add_argument("--record", type=Path, metavar="DIR", default=Path("docs/last-run"), help="the record's folder")
+    p.add_argument("--readme", type=Path, metavar="FILE", default=Path("README.md"),
+                   help="the README whose section is rewritten")
+    p.add_argument("--paper-config", type=Path, metavar="FILE", default=Path("config/config.yaml"),
+                   help="the paper's study, against which the run is compared")
+    p.add_argument("--wall-seconds", type=float, metavar="SECONDS", default=None,
+                   help="the run's wall time, to keep in run.json (default: not recorded)")
+    p.add_argument("--note", default=None, metavar="TEXT",
+                   help="a remark kept in run.json and the README (default: none)")
+    p.add_argument("--readme-only", action="store_true",
+                   help="rewrite the README's section from the record already in --record (no results needed)")
+    p.set_defaults(func=_cmd_record_run, set=[])
     return parser
 
 

@@ -1,7 +1,14 @@
-# The claims report (issue 14): every qualitative claim of the paper's Results and Discussion that
-# the grid can test, with its verdict. Thin call of ecmfate.claims.
+# The claims report: every qualitative claim of the paper's Results and Discussion that the grid
+# can test, with its verdict. Thin call of ecmfate.claims.
+from ecmfate.reproduction import report_summary
 
 CLAIMS_TABLE = "results/tables/claims.csv"
+
+# The report's front page (workflow/report/workflow.rst) and the claims caption state this run's
+# verdicts. Snakemake renders the front page with nothing but the config, so the summary of the
+# claims table, when it exists (`snakemake --report` runs after the table is built), is handed over
+# in the config under a key that no rule reads; None before the first run.
+config["_claims_summary"] = report_summary(CLAIMS_TABLE, UPSILON_TABLE, REGION)
 
 
 rule claims:
