@@ -78,6 +78,7 @@ def test_record_run_writes_the_record_and_rewrites_only_the_readme_section(tmp_p
     c = pd.read_csv(rec / "claims.csv")["verdict"].value_counts()
     assert f"{c['holds']} of the paper's 25 tested claims hold, {c['fails']} fail" in section  # both > 1 here
     assert "not the paper's study" in section and "(two seeds)" in section and "`0123456`" in section
+    assert "Partly" not in section and "Yes" not in section
     assert "108 reconstructions (3 tissues × 3 ν_f* × 6 P_f × 1 ν_D* × 2 seeds)" in section
 
 
@@ -88,6 +89,7 @@ def test_the_papers_study_is_named_as_such(tmp_path):
     assert meta["paper_study"] is True and meta["wall_seconds"] is None
     section = reproduction.current_section((root / "README.md").read_text())
     assert "The last recorded run is the paper's study" in section and "not the paper's study" not in section
+    assert section.splitlines()[1].startswith("**Partly: ")
 
 
 def test_record_refuses_a_run_of_another_grid_and_writes_nothing(tmp_path, capsys):
@@ -165,8 +167,9 @@ def test_section_words_follow_the_counts():
     assert "Untestable" not in s
     assert "a: regeneration 1, scar 1 (1 of the 2 grid points regenerate)" in s
     s = reproduction.readme_section(synthetic_record(["fails"], [("a", "scar")], paper_study=False))
-    assert s.splitlines()[1].startswith("**No: 0 of the paper's 1 tested claims hold, 1 fails.**")
-    assert "**The last recorded run is not the paper's study**" in s and "do not test the paper" in s
+    assert s.splitlines()[1].startswith("**This record cannot tell: the last recorded run is not the paper's study.**")
+    assert "In it, 0 of the paper's 1 tested claims hold, 1 fails; these verdicts do not test the paper" in s
+    assert "**No" not in s
 
 
 def test_report_summary_of_a_run_and_of_none(tmp_path):

@@ -132,6 +132,10 @@ def test_smoke_report(smoke_run):
     for name in ("fig1_model", "fig3_regular", "fig5_upsilon_regular", "fig8_upsilon_nuD1", "figA3_psi",
                  "phase_upsilon", "table1_parameters", "S1.mp4"):
         assert name in html, name
+    # its front page says what this run's claims table found, from that table (not a number typed in)
+    verdicts = pd.read_csv(work / "results/tables/claims.csv")["verdict"].value_counts()
+    assert f"In this run: {verdicts.get('holds', 0)} of the paper's {verdicts.sum()} tested claims" in html
+    assert "A rebuilt figure is not a reproduced finding" in html
 
 
 @pytest.mark.slow

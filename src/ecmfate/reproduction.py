@@ -224,7 +224,8 @@ def _short(commit) -> str:
     return ", ".join(f"`{c[:7]}{'-dirty' if c.endswith('-dirty') else ''}`" for c in commits)
 
 
-def _run_phrase(meta: dict) -> str:
+def _headline(claims: pd.DataFrame, meta: dict) -> str:
+    """The first paragraph: the answer, and the run it comes from."""
     files = " + ".join(f"`{f}`" for f in meta["config_files"])
     when = (meta.get("last_result_written") or "")[:10]
     version = meta["model_version"] if not isinstance(meta["model_version"], list) else ", ".join(meta["model_version"])
@@ -232,10 +233,12 @@ def _run_phrase(meta: dict) -> str:
              + (f", finished {when}" if when else ""))
     region = "" if meta.get("region", "wound") == "wound" else f", region {meta['region']}"
     if meta["paper_study"]:
-        return f"The last recorded run is the paper's study ({files}: {facts}{region})."
+        return (f"**{_verdict_word(claims)}: {_claims_phrase(claims)}.** The last recorded run is the paper's "
+                f"study ({files}: {facts}{region}).")
     note = f" ({meta['note']})" if meta.get("note") else ""
-    return (f"**The last recorded run is not the paper's study**: it ran {files}{note}: {facts}{region}. "
-            "Its verdicts do not test the paper; `make record-run` after the full study replaces them.")
+    return ("**This record cannot tell: the last recorded run is not the paper's study.** "
+            f"It ran {files}{note}: {facts}{region}. In it, {_claims_phrase(claims)}; these verdicts do not "
+            "test the paper, and `make record-run` after the full study replaces them.")
 
 
 def _claim_line(r) -> str:
@@ -245,7 +248,7 @@ def _claim_line(r) -> str:
 def readme_section(record: Record) -> str:
     """The README's "Does it reproduce the paper?" text, markers included (ends with a newline)."""
     claims, meta = record.claims, record.meta
-    lines = [README_START, f"**{_verdict_word(claims)}: {_claims_phrase(claims)}.** {_run_phrase(meta)}", "",
+    lines = [README_START, _headline(claims, meta), "",
              "Outcome of each grid point (means over the seeds; the rule is in `results/tables/claims.md`): "
              f"{_outcomes_phrase(record.outcomes)}.", ""]
     fails = claims[claims["verdict"] == "fails"]
