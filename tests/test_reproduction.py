@@ -19,6 +19,25 @@ README_HEAD = "# readme\n\nintro\n\n## Does it reproduce the paper?\n\n"
 README_TAIL = "\n## Quick look\n\ntext after\n"
 
 
+def test_readme_section_is_the_one_the_tracked_record_makes():
+    """Every number of the README's section comes from docs/last-run/ (the repository's files only)."""
+    record = reproduction.read_record(ROOT / "docs" / "last-run")
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    assert reproduction.current_section(readme) == reproduction.readme_section(record), (
+        "README.md's reproduction section differs from what docs/last-run/ makes: after a full run, "
+        "`make record-run`; to rebuild the section from the tracked record, "
+        "`.venv/bin/ecmfate record-run --readme-only`")
+    # the record is a whole one: one claims table of this version, one outcome per grid point
+    assert list(record.claims.columns) == claims.CLAIM_COLUMNS
+    meta = record.meta
+    g = meta["grid"]
+    assert meta["reconstructions"] == len(g["tissue"]) * len(g["nu_f"]) * len(g["P_f"]) * len(g["nu_D"]) * len(
+        g["seeds"])
+    assert len(record.outcomes) == meta["reconstructions"] // len(g["seeds"])
+    for f in meta["config_files"]:
+        assert (ROOT / f).is_file(), f
+
+
 # ------------------------------------------------------------------ a finished run, made by hand
 GRID = {"tissue": ["regular", "moderate", "dynamic"], "nu_f": [0.25, 1, 2], "P_f": [0, 0.1, 0.2, 0.3, 0.4, 0.5],
         "nu_D": [0.5]}
