@@ -1,6 +1,6 @@
 # ecmfate: rebuild every figure of Peurichard et al. (2019) from config/config.yaml.
 #   snakemake --cores 2                                  # the paper (profile profiles/default is used automatically)
-#   snakemake --cores 2 --configfile config/smoke.yaml   # the 5-minute smoke workflow
+#   snakemake --cores 2 --configfile config/smoke.yaml   # the smoke workflow (README, "Quick look")
 # See README.md. Rules live in workflow/rules/, the model in src/ecmfate/.
 
 configfile: "config/config.yaml"
