@@ -14,9 +14,9 @@
    largest relative excess of the exact energy over a very tight relax (L-BFGS to residual 1e-4)
    from the same input, over the first ``--refs`` steps; and over the very tight relax continued
    from the step's own output (what the step left of the descent in its own basin: on this glassy
-   landscape the tight relax from the input may end in another local minimum, docs/performance.md);
+   landscape the tight relax from the input may end in another local minimum, docs/performance-history.md);
    and the same excess after the last of the 10 steps (the lag accumulated along the path: each stop
-   leaves part of the avalanche-like creep to the next step, docs/performance.md).
+   leaves part of the avalanche-like creep to the next step, docs/performance-history.md).
 3. ``--protocols``: both minimisers through a whole homeostasis and an 80 t_ref reconstruction, with
    the lag of each run's final (written) state: its energy above its very tight relax.
 4. ``--inputs``: the default minimiser from every cached input (3 growth steps each): the energy

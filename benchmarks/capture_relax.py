@@ -13,7 +13,7 @@ multipliers), the parameters, the RelaxInfo and the per-step log so far, then ex
     d = pickle.load(open("slow.pkl", "rb"))
     out, info = mechanics.relax(d["t_in"], d["params"], copy.deepcopy(d["nl_in"]))
 
-(docs/performance.md uses such captures to diagnose the minimiser's slow windows.)
+(docs/performance-history.md uses such captures to diagnose the minimiser's slow windows.)
 """
 
 from __future__ import annotations

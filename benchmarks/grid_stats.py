@@ -1,4 +1,4 @@
-"""Minimiser statistics of a finished grid run, per tissue (the counts of docs/performance.md,
+"""Minimiser statistics of a finished grid run, per tissue (the counts of docs/performance-history.md,
 "Version 10 on the whole grid").
 
 For every reconstruction file under ROOT/results/reconstruction: the sum of ``relax_iterations``
