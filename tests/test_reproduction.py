@@ -11,7 +11,7 @@ import pytest
 import yaml
 from test_claims import paper_outcome, table
 
-from ecmfate import claims, reproduction
+from ecmfate import claims, outcomes, reproduction
 from ecmfate.cli import EXIT_BAD_INPUT, main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -99,6 +99,7 @@ def test_record_run_writes_the_record_and_rewrites_only_the_readme_section(tmp_p
     assert "not the paper's study" in section and "(two seeds)" in section and "`0123456`" in section
     assert "Partly" not in section and "Yes" not in section
     assert "108 reconstructions (3 tissues × 3 ν_f* × 6 P_f × 1 ν_D* × 2 seeds)" in section
+    assert f"(means over the seeds; {outcomes.rule_text()}): regular: " in section
 
 
 def test_the_papers_study_is_named_as_such(tmp_path):
@@ -155,10 +156,10 @@ def test_the_readme_needs_its_two_markers(tmp_path, capsys, text, found):
     assert found in capsys.readouterr().err and not (root / "docs").exists()
 
 
-def synthetic_record(verdicts, outcomes, paper_study=True) -> reproduction.Record:
+def synthetic_record(verdicts, points, paper_study=True) -> reproduction.Record:
     rows = [{"id": f"claim_{i}", "section": f"Results 3.{i}", "quote": "q", "test": f"test {i}",
              "measured": "m", "verdict": v} for i, v in enumerate(verdicts)]
-    out = pd.DataFrame([{"tissue": t, "outcome": o} for t, o in outcomes])
+    out = pd.DataFrame([{"tissue": t, "outcome": o} for t, o in points])
     meta = {"config_files": ["config/config.yaml"], "paper_study": paper_study, "note": None, "region": "wound",
             "reconstructions": 6, "grid": {"tissue": ["a", "b"], "nu_f": [1], "P_f": [0.1], "nu_D": [0.5],
                                            "seeds": [1, 2, 3]},

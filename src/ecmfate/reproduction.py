@@ -8,8 +8,8 @@ A finished workflow run leaves its verdicts in ``results/tables/claims.csv``. ``
 * ``docs/last-run/outcomes.csv``: the outcome of every grid point (means over the seeds, the rule of
   :mod:`ecmfate.outcomes`), from ``results/tables/upsilon.csv``;
 * ``docs/last-run/run.json``: what ran: the config files and whether they are the paper's study,
-  the grid, the model version, git commit and ecmfate version written in the reconstruction files,
-  when those files were written, and the wall time when it is given;
+  the grid, the outcome rule, the model version, git commit and ecmfate version written in the
+  reconstruction files, when those files were written, and the wall time when it is given;
 
 and rewrites the README's section between :data:`README_START` and :data:`README_END` from that
 record (:func:`readme_section`). The test suite rebuilds the section from the tracked record and
@@ -91,7 +91,7 @@ def make_record(results: str | Path, config_files: Sequence[str | Path], paper_c
     the table it reads, or the run's grid is not the config's."""
     from . import config as config_mod
     from .claims import CLAIM_COLUMNS
-    from .outcomes import outcome_table
+    from .outcomes import outcome_table, rule_text
 
     results = Path(results)
     files = list(dict.fromkeys(Path(f) for f in config_files))
@@ -135,6 +135,7 @@ def make_record(results: str | Path, config_files: Sequence[str | Path], paper_c
         "paper_study": study == paper,
         "note": note,
         "region": study["region"],
+        "outcome_rule": rule_text(),
         "reconstructions": len(wanted),
         "grid": {"tissue": list(g["tissue"]), "nu_f": list(g["nu_f"]), "P_f": list(g["P_f"]),
                  "nu_D": list(g["nu_D"]), "seeds": list(cfg["seeds"])},
@@ -248,9 +249,9 @@ def _claim_line(r) -> str:
 def readme_section(record: Record) -> str:
     """The README's "Does it reproduce the paper?" text, markers included (ends with a newline)."""
     claims, meta = record.claims, record.meta
+    rule = f"; {meta['outcome_rule']}" if meta.get("outcome_rule") else ""
     lines = [README_START, _headline(claims, meta), "",
-             "Outcome of each grid point (means over the seeds; the rule is in `results/tables/claims.md`): "
-             f"{_outcomes_phrase(record.outcomes)}.", ""]
+             f"Outcome of each grid point (means over the seeds{rule}): {_outcomes_phrase(record.outcomes)}.", ""]
     fails = claims[claims["verdict"] == "fails"]
     if len(fails):
         lines += ["What fails (the paper's claim, as tested):", "", *(_claim_line(r) for r in fails.itertuples()), ""]
