@@ -119,9 +119,10 @@ def make_record(results: str | Path, config_files: Sequence[str | Path], paper_c
     wanted = _config_points(cfg)
     if ran != wanted:
         missing, extra = sorted(wanted - ran), sorted(ran - wanted)
+        parts = [f"{len(pts)} {what}" + (f" (e.g. {'/'.join(pts[0])})" if pts else "")
+                 for pts, what in ((missing, "point(s) of the config missing"), (extra, "not in the config"))]
         raise RecordError(f"{upsilon_path} holds another grid than {', '.join(map(str, files))}: "
-                          f"{len(missing)} point(s) of the config missing (e.g. {missing[:1]}), {len(extra)} not in "
-                          f"it (e.g. {extra[:1]}); pass the config files the run used")
+                          f"{', '.join(parts)}; pass the config files the run used")
 
     prov = [_provenance(results / "reconstruction" / t / f"nuf~{a}_Pf~{b}_nuD~{c}" / f"seed~{s}.h5")
             for t, a, b, c, s in sorted(wanted)]
