@@ -13,7 +13,7 @@ multipliers), the parameters, the RelaxInfo and the per-step log so far, then ex
     d = pickle.load(open("slow.pkl", "rb"))
     out, info = mechanics.relax(d["t_in"], d["params"], copy.deepcopy(d["nl_in"]))
 
-(docs/performance.md uses such captures to diagnose the minimiser's slow windows.)
+(docs/performance-history.md uses such captures to diagnose the minimiser's slow windows.)
 """
 
 from __future__ import annotations
@@ -71,8 +71,8 @@ def main(argv=None) -> int:
         return out, info
 
     mechanics.relax = wrapped
-    args = ["reconstruct", a.injured, "--nu-f", a.nu_f, "--P-f", a.P_f, "--nu-D", a.nu_D, "--seed", a.seed,
-            "-o", a.output + ".run.h5"]
+    args = ["reconstruct", a.injured, "--fibre-freq", a.nu_f, "--new-link-prob", a.P_f, "--signal-death-freq", a.nu_D,
+            "--seed", a.seed, "-o", a.output + ".run.h5"]
     for s in a.set:
         args += ["--set", s]
     cli_main(args)

@@ -46,6 +46,19 @@ def test_paper_config_dag():
     assert jobs["video"] == 4
 
 
+def test_quick_config_is_the_paper_config_with_one_seed():
+    """config/quick.yaml (the README's quick look) is config/config.yaml with seeds [1]: the same
+    grid, figures and model, so its runs are the full study's seed-1 runs."""
+    import yaml
+
+    paper = yaml.safe_load((ROOT / "config" / "config.yaml").read_text())
+    quick = yaml.safe_load((ROOT / "config" / "quick.yaml").read_text())
+    assert quick.pop("seeds") == [1] and paper.pop("seeds") == [1, 2, 3]
+    assert quick == paper
+    jobs = planned_jobs(ROOT, "--configfile", "config/quick.yaml", "--forceall")
+    assert jobs["reconstruct"] == 3 * 3 * 6 * 2 and jobs["homeostasis"] == 3
+
+
 def test_video_runs_are_grid_runs_with_more_snapshots():
     """A video's grid point keeps a snapshot every video_snapshot_every t_ref (an output-only
     setting), the other grid points do not; no extra simulation runs for the videos."""
@@ -119,6 +132,10 @@ def test_smoke_report(smoke_run):
     for name in ("fig1_model", "fig3_regular", "fig5_upsilon_regular", "fig8_upsilon_nuD1", "figA3_psi",
                  "phase_upsilon", "table1_parameters", "S1.mp4"):
         assert name in html, name
+    # its front page says what this run's claims table found, from that table (not a number typed in)
+    verdicts = pd.read_csv(work / "results/tables/claims.csv")["verdict"].value_counts()
+    assert f"In this run: {verdicts.get('holds', 0)} of the paper's {verdicts.sum()} tested claims" in html
+    assert "A rebuilt figure is not a reproduced finding" in html
 
 
 @pytest.mark.slow
