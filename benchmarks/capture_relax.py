@@ -71,7 +71,7 @@ def main(argv=None) -> int:
         return out, info
 
     mechanics.relax = wrapped
-    args = ["reconstruct", a.injured, "--fibre-freq", a.nu_f, "--new-link-prob", a.P_f, "--signal-death-freq", a.nu_D,
+    args = ["reconstruct", a.injured, "--nu-f", a.nu_f, "--p-f", a.P_f, "--nu-death", a.nu_D,
             "--seed", a.seed, "-o", a.output + ".run.h5"]
     for s in a.set:
         args += ["--set", s]

@@ -68,7 +68,7 @@ def test_relax_lbfgs_reaches_the_residual_it_reports(tmp_path):
 
 def test_protocol_commands_and_determinism(tmp_path):
     h, i = tmp_path / "hom.h5", tmp_path / "inj.h5"
-    assert main(["homeostasis", "--link-fraction", "0.35", "--unlinking-freq", "0.1", "--seed", "2", *SMALL,
+    assert main(["homeostasis", "--chi-l", "0.35", "--nu-d", "0.1", "--seed", "2", *SMALL,
                  "-o", str(h)]) == 0
     assert main(["injure", str(h), "-o", str(i)]) == 0
     inj = io.read_run(i)
@@ -76,7 +76,7 @@ def test_protocol_commands_and_determinism(tmp_path):
     outs = []
     for name in ("r1.h5", "r2.h5"):
         r = tmp_path / name
-        assert main(["reconstruct", str(i), "--fibre-freq", "2", "--new-link-prob", "0.5", "--signal-death-freq", "1",
+        assert main(["reconstruct", str(i), "--nu-f", "2", "--p-f", "0.5", "--nu-death", "1",
                      "--seed", "5", "-o", str(r)]) == 0
         outs.append(r)
     r1, r2 = io.read_run(outs[0]), io.read_run(outs[1])
@@ -115,8 +115,8 @@ def test_errors_are_one_line(tmp_path, args, msg):
 def test_reconstruct_refuses_uninjured_input(tmp_path):
     h = tmp_path / "hom.h5"
     assert main(["init", "--seed", "1", *SMALL, "-o", str(h)]) == 0
-    rc, out, err = run_cli("reconstruct", h, "--fibre-freq", "1", "--new-link-prob", "0.1",
-                           "--signal-death-freq", "0.5", "--seed", "1", "-o", tmp_path / "r.h5")
+    rc, out, err = run_cli("reconstruct", h, "--nu-f", "1", "--p-f", "0.1",
+                           "--nu-death", "0.5", "--seed", "1", "-o", tmp_path / "r.h5")
     assert rc != 0 and "injure" in err and not (tmp_path / "r.h5").exists()
 
 
@@ -135,14 +135,18 @@ def test_long_options_are_lower_case_and_never_differ_only_by_case():
     for name, p in _commands().items():
         shown = [o for a in _visible(p) for o in a.option_strings if o.startswith("--")]
         assert all(o == o.lower() for o in shown), (name, shown)
-        every = [o for a in p._actions for o in a.option_strings]
-        lowered = [o.lower() for o in every]
-        assert len(set(lowered)) == len(lowered), (name, every)  # hidden aliases included
+        # two options whose names differ only by case must be one option (an old spelling kept as a
+        # hidden alias of the same parameter, e.g. --P-f of --p-f), never two parameters (--nu-d, --nu-D)
+        dests = {}
+        for a in p._actions:
+            for o in a.option_strings:
+                dests.setdefault(o.lower(), set()).add(a.dest)
+        assert all(len(d) == 1 for d in dests.values()), (name, dests)
 
 
 @pytest.mark.parametrize("old, new", sorted(OLD_SPELLINGS.items()))
 def test_old_spellings_are_hidden_aliases_of_the_new_names(old, new):
-    name = "homeostasis" if new in ("--link-fraction", "--unlinking-freq") else "reconstruct"
+    name = "homeostasis" if new in ("--chi-l", "--nu-d") else "reconstruct"
     p = _commands()[name]
     required = ["--seed", "1", "-o", "x.h5"] + (["in.h5"] if name == "reconstruct" else [])
     a, b = p.parse_args([new, "0.3", *required]), p.parse_args([old, "0.3", *required])

@@ -171,8 +171,8 @@ def tiny_run(tmp_path_factory):
         sets += ["--set", kv]
     assert cli.main(["homeostasis", "--seed", "1", *sets, "-o", str(d / "h.h5")]) == 0
     assert cli.main(["injure", str(d / "h.h5"), "-o", str(d / "i.h5")]) == 0
-    assert cli.main(["reconstruct", str(d / "i.h5"), "--fibre-freq", "2", "--new-link-prob", "0.5",
-                     "--signal-death-freq", "0.5", "--seed", "1", "-o", str(d / "r.h5")]) == 0
+    assert cli.main(["reconstruct", str(d / "i.h5"), "--nu-f", "2", "--p-f", "0.5",
+                     "--nu-death", "0.5", "--seed", "1", "-o", str(d / "r.h5")]) == 0
     return d
 
 

@@ -46,7 +46,7 @@ pytest_plugins = ["workflow_helpers"]
 SMALL = ["--set", "domain_area=144", "--set", "n_fibers=177", "--set", "N_omega=144",
          "--set", "n_cells_target=21", "--set", "t_homeostasis=1.0", "--set", "t_reconstruction=0.5",
          "--set", "snapshot_every=0.25", "--set", "snapshot_times=0.2,0.5"]
-REC = ["--fibre-freq", "2", "--new-link-prob", "0.5", "--signal-death-freq", "0.5", "--seed", "3"]
+REC = ["--nu-f", "2", "--p-f", "0.5", "--nu-death", "0.5", "--seed", "3"]
 
 
 def run_cli(*args, timeout=120, extra_env=None, cwd=None):
@@ -76,7 +76,7 @@ def small(tmp_path_factory):
     reconstruction (0.5 t_ref)."""
     d = tmp_path_factory.mktemp("small")
     hom, inj, rec = d / "hom.h5", d / "inj.h5", d / "rec.h5"
-    assert main(["homeostasis", "--link-fraction", "0.1", "--unlinking-freq", "1e-3", "--seed", "1", *SMALL,
+    assert main(["homeostasis", "--chi-l", "0.1", "--nu-d", "1e-3", "--seed", "1", *SMALL,
                  "--set", "t_homeostasis=4", "-o", str(hom)]) == 0
     assert main(["injure", str(hom), "-o", str(inj)]) == 0
     assert main(["reconstruct", str(inj), *REC, "-o", str(rec)]) == 0
@@ -273,7 +273,7 @@ def test_numerical_failure_is_one_line_with_time_and_no_output(small, tmp_path, 
     if command == "reconstruct":
         args = ["reconstruct", small["inj"], *REC]
     elif command == "homeostasis":
-        args = ["homeostasis", "--link-fraction", "0.1", "--unlinking-freq", "1e-3", "--seed", "1"]
+        args = ["homeostasis", "--chi-l", "0.1", "--nu-d", "1e-3", "--seed", "1"]
     else:
         args = ["relax", small["rec"]]
     rc, _, err = run_cli(*args, *SMALL, *extra, "-o", out)

@@ -10,9 +10,10 @@ reported as one line on stderr with a non-zero exit status (:data:`EXIT_CODES`, 
 
 No output file is written unless the command succeeded (files appear atomically).
 
-Option names are the paper's words, lower case (``--unlinking-freq`` for nu_d, ``--signal-death-freq``
-for nu_D*, which differed only by case as ``--nu-d`` / ``--nu-D``); the symbol spellings of earlier
-versions still work but are not listed (:data:`OLD_SPELLINGS`).
+Option names are the paper's symbols in lower case (``--chi-l``, ``--nu-d``, ``--nu-f``, ``--p-f``); the
+signal death frequency nu_D*, which differed from the unlinking frequency nu_d only by case, is
+``--nu-death``. The spellings of earlier versions (``--P-f``, ``--nu-D``) still work but are not listed
+(:data:`OLD_SPELLINGS`).
 """
 
 from __future__ import annotations
@@ -34,8 +35,7 @@ EXIT_CODES = {
     EXIT_INTERRUPTED: "interrupted (Ctrl-C)",
 }
 #: the option spellings of earlier versions, kept as hidden aliases: old -> new
-OLD_SPELLINGS = {"--chi-l": "--link-fraction", "--nu-d": "--unlinking-freq", "--nu-f": "--fibre-freq",
-                 "--P-f": "--new-link-prob", "--nu-D": "--signal-death-freq"}
+OLD_SPELLINGS = {"--P-f": "--p-f", "--nu-D": "--nu-death"}
 #: commands for the workflow and the maintainers, not listed among the user commands
 INTERNAL_COMMANDS = {
     "warmup": "compile and cache every numba kernel (the workflow runs it once before its parallel jobs)",
@@ -72,10 +72,11 @@ def _param_default(name: str):
 
 
 def _add_value(p: argparse.ArgumentParser, new: str, dest: str, help: str, metavar: str) -> None:
-    """A float option under its paper-vocabulary name, and its old symbol spelling as a hidden alias."""
+    """A float option under its name, and its spelling of earlier versions (if it had another) as a
+    hidden alias."""
     p.add_argument(new, type=float, dest=dest, metavar=metavar, help=help)
-    old = next(o for o, n in OLD_SPELLINGS.items() if n == new)
-    p.add_argument(old, type=float, dest=dest, help=argparse.SUPPRESS)
+    for old in (o for o, n in OLD_SPELLINGS.items() if n == new):
+        p.add_argument(old, type=float, dest=dest, help=argparse.SUPPRESS)
 
 
 def _overrides(pairs: list[str] | None) -> dict[str, str]:
@@ -304,7 +305,7 @@ exit status:
 internal commands (not for everyday use; each has --help):
 {internal}
 
-Example: ecmfate homeostasis --link-fraction 0.1 --unlinking-freq 1e-3 --seed 1 -o hom.h5
+Example: ecmfate homeostasis --chi-l 0.1 --nu-d 1e-3 --seed 1 -o hom.h5
 The model, every parameter and its source: docs/model.md. Peurichard et al., J. Theor. Biol. 469
 (2019) 127-136, doi:10.1016/j.jtbi.2019.02.017."""
 
@@ -356,10 +357,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_info)
 
     p = command("homeostasis", "grow a tissue at equilibrium from the initial network")
-    _add_value(p, "--link-fraction", "chi_l", metavar="FRACTION",
+    _add_value(p, "--chi-l", "chi_l", metavar="FRACTION",
                help=f"fraction of linked fibres chi_l (default: {_param_default('chi_l'):g}; the paper's "
                     "tissues: 0.1 regular, 0.35 moderate and dynamic)")
-    _add_value(p, "--unlinking-freq", "nu_d", metavar="FREQ",
+    _add_value(p, "--nu-d", "nu_d", metavar="FREQ",
                help=f"unlinking frequency nu_d of a linked pair, per t_ref (default: {_param_default('nu_d'):g}; "
                     "the paper's tissues: 1e-3 regular, 1e-2 moderate, 1e-1 dynamic)")
     _add_common(p, seed=True, quiet=True)
@@ -372,13 +373,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = command("reconstruct", "run the repair phase from an injured tissue")
     p.add_argument("input", type=Path, help="file written by 'ecmfate injure'")
-    _add_value(p, "--fibre-freq", "nu_f", metavar="FREQ",
+    _add_value(p, "--nu-f", "nu_f", metavar="FREQ",
                help="fibre insemination frequency nu_f* after the injury (default: the value stored in "
                     f"the input file: {_param_default('nu_f'):g} unless set when it was made)")
-    _add_value(p, "--new-link-prob", "P_f", metavar="PROB",
+    _add_value(p, "--p-f", "P_f", metavar="PROB",
                help="linking probability P_f of the new fibres' crossings (default: the value stored "
                     f"in the input file: {_param_default('P_f'):g} unless set when it was made)")
-    _add_value(p, "--signal-death-freq", "nu_D", metavar="FREQ",
+    _add_value(p, "--nu-death", "nu_D", metavar="FREQ",
                help="death frequency nu_D* of the injury-signalling particles (default: the value "
                     f"stored in the input file: {_param_default('nu_D'):g} unless set when it was made)")
     p.add_argument("--quantify", type=Path, default=None, metavar="CSV",

@@ -49,7 +49,7 @@ rule homeostasis:
     conda:
         "../../environment.yml"
     shell:
-        ecmfate_cli() + " homeostasis --link-fraction {params.chi_l} --unlinking-freq {params.nu_d} --seed {wildcards.seed} "
+        ecmfate_cli() + " homeostasis --chi-l {params.chi_l} --nu-d {params.nu_d} --seed {wildcards.seed} "
         "{params.sets} -o {output} > {log} 2>&1"
 
 
@@ -98,6 +98,6 @@ rule reconstruct:
     conda:
         "../../environment.yml"
     shell:
-        ecmfate_cli() + " reconstruct {input} --fibre-freq {wildcards.nu_f} --new-link-prob {wildcards.P_f} "
-        "--signal-death-freq {wildcards.nu_D} --seed {wildcards.seed} {params.sets} {params.quantify_sets} "
+        ecmfate_cli() + " reconstruct {input} --nu-f {wildcards.nu_f} --p-f {wildcards.P_f} "
+        "--nu-death {wildcards.nu_D} --seed {wildcards.seed} {params.sets} {params.quantify_sets} "
         "-o {output.h5} --quantify {output.csv} > {log} 2>&1"

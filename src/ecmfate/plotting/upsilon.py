@@ -19,8 +19,15 @@ import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 
-from ..outcomes import (OUTCOMES, OVERFILL_CELL_RATIO, REGENERATION_MAX, SCAR_CELL_RATIO, SCAR_LINK_RATIO,
-                        classify_outcome, outcome_table)
+from ..outcomes import (
+    OUTCOMES,
+    OVERFILL_CELL_RATIO,
+    REGENERATION_MAX,
+    SCAR_CELL_RATIO,
+    SCAR_LINK_RATIO,
+    classify_outcome,
+    outcome_table,
+)
 from ..outcomes import _check as _check_table
 from .style import fmt_number, nu_f_colours, use_style
 
