@@ -214,8 +214,8 @@ def test_injury_signals_hold_births_down():
     for n_signals in (400, 0):
         pre, injured = net.with_phase("homeostasis"), net.with_phase("injured")
         rng = np.random.default_rng(1)
-        injured.Z = wrap_positions(np.stack([rng.uniform(-L / 2, 0.0, n_signals), rng.uniform(-L / 2, L / 2, n_signals)],
-                                            1), L)
+        Z = np.stack([rng.uniform(-L / 2, 0.0, n_signals), rng.uniform(-L / 2, L / 2, n_signals)], 1)
+        injured.Z = wrap_positions(Z, L)
         last = protocols.reconstruct(pre, injured, params, seed=2).snapshots[-1]
         assert last.n_signals == n_signals
         x = wrap_positions(last.X, L)[:, 0]
