@@ -1,13 +1,14 @@
-"""Benchmark of the minimisers of ``mechanics.relax`` (issue 12) at paper size, one core.
+"""Benchmark of the minimiser of ``mechanics.relax`` (issue 12) at paper size, one core.
 
     python benchmarks/bench_minimiser.py [--steps 12] [--refs 3] [--repeats 3] [--protocols] [--inputs] [--scale16]
 
 1. States: a paper-size homeostasis (regular tissue, seed 1) and the first 6 t_ref of a
-   reconstruction (nu_f* 2, P_f 0.5, as ``bench_protocols.py``), model version 2's minimiser (projected
-   gradient, energy stall: the states the issue was measured on; the same random streams); the relax inputs
-   at the end of the homeostasis and at t = 5 t_ref (cached in benchmarks/out/minimiser_states.pkl).
+   reconstruction (nu_f* 2, P_f 0.5, as ``bench_protocols.py``) with the default minimiser; the relax
+   inputs at the end of the homeostasis and at t = 5 t_ref (cached in benchmarks/out/minimiser_states.pkl).
+   (Until issue 29 they were the states of model version 2's projected gradient, the minimiser the
+   issue was measured on, which was removed then: docs/performance.md's tables used those.)
 2. Each state is relaxed to a stationary point (L-BFGS to residual 1e-3, not timed); then, for each
-   method x tolerance, 10 growth steps (R^3 += 7e-4, one time step of cell growth) along the method's
+   tolerance, 10 growth steps (R^3 += 7e-4, one time step of cell growth) along the run's
    own path, lists and warm start carried as in the protocols: median ms per step (first step left
    out; each step's time the best of ``--repeats`` runs of the deterministic path), median
    iterations, median / largest relative KKT residual (``RelaxInfo.residual``), and the
@@ -17,8 +18,8 @@
    landscape the tight relax from the input may end in another local minimum, docs/performance-history.md);
    and the same excess after the last of the 10 steps (the lag accumulated along the path: each stop
    leaves part of the avalanche-like creep to the next step, docs/performance-history.md).
-3. ``--protocols``: both minimisers through a whole homeostasis and an 80 t_ref reconstruction, with
-   the lag of each run's final (written) state: its energy above its very tight relax.
+3. ``--protocols``: the default minimiser through a whole homeostasis and an 80 t_ref reconstruction,
+   with the lag of each run's final (written) state: its energy above its very tight relax.
 4. ``--inputs``: the default minimiser from every cached input (3 growth steps each): the energy
    excess depends on the start on this glassy landscape, so this gives its distribution.
 5. ``--scale16``: growth steps on the 1x and 16x states of bench_mechanics (tiled and fresh random)
@@ -52,16 +53,12 @@ from ecmfate.params import Params  # noqa: E402
 OUT = Path(__file__).parent / "out"
 
 CONFIGS = [  # (label, overrides)
-    ("projected_gradient, energy rtol 1e-4 (model version 2's default)",
-     dict(solver_method="projected_gradient", solver_energy_rtol=1e-4)),
-    ("projected_gradient, residual 0.01",
-     dict(solver_method="projected_gradient", solver_energy_rtol=0.0, solver_energy_atol=0.0,
-          solver_residual_rtol=0.01, solver_max_iter=2000)),
-    ("lbfgs, residual 0.03", dict(solver_method="lbfgs", solver_residual_rtol=0.03)),
-    ("lbfgs, residual 0.01 (default)", dict(solver_method="lbfgs", solver_residual_rtol=0.01)),
-    ("lbfgs, residual 0.003", dict(solver_method="lbfgs", solver_residual_rtol=0.003)),
+    ("lbfgs, residual 0.03", dict(solver_residual_rtol=0.03)),
+    ("lbfgs, residual 0.01 (default)", dict(solver_residual_rtol=0.01)),
+    ("lbfgs, residual 0.003", dict(solver_residual_rtol=0.003)),
 ]
-TIGHT = dict(solver_method="lbfgs", solver_residual_rtol=1e-4, solver_max_iter=3000)
+DEFAULT = CONFIGS[1][1]
+TIGHT = dict(solver_residual_rtol=1e-4, solver_max_iter=3000)
 
 
 def base_params() -> Params:
@@ -71,10 +68,8 @@ def base_params() -> Params:
 def warm_jit(p: Params) -> None:
     tiny = p.replace(domain_area=144.0, n_fibers=177, N_omega=144, n_cells_target=21, t_homeostasis=0.1,
                      t_reconstruction=0.1)
-    for meth in ("projected_gradient", "lbfgs"):
-        q = tiny.replace(solver_method=meth)
-        h = protocols.homeostasis(q, 0)
-        protocols.reconstruct(*protocols.injure(h.snapshots[-1], q), q, 0)
+    h = protocols.homeostasis(tiny, 0)
+    protocols.reconstruct(*protocols.injure(h.snapshots[-1], tiny), tiny, 0)
 
 
 def run_protocols(p: Params, steps: int, label: str) -> tuple[list[str], dict]:
@@ -127,18 +122,18 @@ def run_protocols(p: Params, steps: int, label: str) -> tuple[list[str], dict]:
 
 
 def capture(p: Params, steps: int) -> dict:
-    """States at the end of the homeostasis and at t = 5 t_ref of a reconstruction (projected gradient,
+    """States at the end of the homeostasis and at t = 5 t_ref of a reconstruction (the default minimiser,
     seed 1, nu_f* 2, P_f 0.5): the relax inputs of ``steps`` consecutive steps there (cached in
     benchmarks/out/minimiser_states.pkl)."""
     path = OUT / "minimiser_states.pkl"
-    q = p.replace(t_reconstruction=6.0, **CONFIGS[0][1])
+    q = p.replace(t_reconstruction=6.0)
     key = (MODEL_VERSION, q.physics_json())  # a cache from another model version or stream key is stale
     if path.exists():
         with open(path, "rb") as f:
             got = pickle.load(f)
         if isinstance(got, dict) and got.get("key") == key and len(got["states"]["homeostasis"]) >= steps:
             return got["states"]
-    got = run_protocols(q, steps, "projected_gradient")[1]
+    got = run_protocols(q, steps, "default")[1]
     got = {"homeostasis": got["homeostasis (end)"], "reconstruction": got["reconstruction (t = 5)"]}
     OUT.mkdir(exist_ok=True)
     with open(path, "wb") as f:
@@ -181,14 +176,14 @@ def timed_path(start, q: Params, steps: int, repeats: int):
 
 def bench_steps(p: Params, states: dict, refs: int, steps: int = 10, repeats: int = 3) -> list[str]:
     """From each captured state, first relaxed to a stationary point (L-BFGS, residual 1e-3, not
-    timed), ``steps`` growth steps R^3 += 7e-4 (one time step of cell growth) with each method, lists
+    timed), ``steps`` growth steps R^3 += 7e-4 (one time step of cell growth) with each tolerance, lists
     and warm start carried (timed by :func:`timed_path`: the best of ``repeats`` runs); the first
     ``refs`` step inputs also relaxed very tightly (the reference energy)."""
-    lines = ["| state | method, stopping test | ms per step (median) | iterations (median) | residual median / max "
+    lines = ["| state | minimiser, stopping test | ms per step (median) | iterations (median) | residual median / max "
              "| energy above the tight relax (max, %) | energy above its own tight continuation (max, %) "
              "| after the 10th step: above the tight relax (%) |",
              "|---|---|---|---|---|---|---|---|"]
-    prep = p.replace(solver_method="lbfgs", solver_residual_rtol=1e-3, solver_max_iter=5000)
+    prep = p.replace(solver_residual_rtol=1e-3, solver_max_iter=5000)
     for name, sts in states.items():
         s0, info0 = mechanics.relax(sts[-1], prep)
         print(f"{name}: prepared, residual {info0.residual:.2g}, {info0.iterations} iterations", flush=True)
@@ -196,7 +191,7 @@ def bench_steps(p: Params, states: dict, refs: int, steps: int = 10, repeats: in
             q = p.replace(**over)
             res, its, exc, tight_res, own = [], [], [], [], []
             times, path = timed_path(mechanics.relax(s0, q)[0], q, steps, repeats)
-            for k, (g, cur, info) in enumerate(path):  # growth steps along the method's own path
+            for k, (g, cur, info) in enumerate(path):  # growth steps along the run's own path
                 res.append(info.residual)
                 its.append(info.iterations)
                 if k < refs or k == steps - 1:  # the same input relaxed very tightly, and this step's output too
@@ -227,7 +222,7 @@ def bench_inputs(p: Params, states: dict, steps: int = 3, repeats: int = 3) -> l
     lines = ["| state | input | ms per step (median) | iterations (median) | residual max "
              "| above the tight relax (max, %) | above its own tight continuation (max, %) |",
              "|---|---|---|---|---|---|---|"]
-    prep = p.replace(solver_method="lbfgs", solver_residual_rtol=1e-3, solver_max_iter=5000)
+    prep = p.replace(solver_residual_rtol=1e-3, solver_max_iter=5000)
     tight = p.replace(**TIGHT)
     summary = []
     for name, sts in states.items():
@@ -271,7 +266,7 @@ def bench_scale16(p: Params, methods, repeats: int = 3) -> list[str]:
              "| 16x: ms per step (median / mean), iterations | 16x / 1x: total time | per iteration |",
              "|---|---|---|---|---|---|---|"]
     base = paper_state(p, 1)
-    prep = p.replace(**CONFIGS[3][1], solver_max_iter=5000)
+    prep = p.replace(**DEFAULT, solver_max_iter=5000)
     base = mechanics.relax(base, prep)[0]
     big_r = mechanics.relax(paper_state(p, 16), prep)[0]
     for label, over in methods:
@@ -298,7 +293,7 @@ def main(argv=None) -> int:
     ap.add_argument("--refs", type=int, default=3)
     ap.add_argument("--repeats", type=int, default=3,
                     help="runs of each timed growth path; a step's time is its best (default 3)")
-    ap.add_argument("--protocols", action="store_true", help="also run both minimisers through the protocols")
+    ap.add_argument("--protocols", action="store_true", help="also run the minimiser through the protocols")
     ap.add_argument("--scale16", action="store_true")
     ap.add_argument("--inputs", action="store_true",
                     help="also run the default minimiser from every cached relax input (3 steps each)")
@@ -314,13 +309,11 @@ def main(argv=None) -> int:
                  "residual median / 99th percentile | final state above its tight relax (%) "
                  "| final cells / fibres / links |",
                  "|---|---|---|---|---|---|---|---|---|"]
-        for label, over in (("projected_gradient (model version 2)", CONFIGS[0][1]),
-                            ("lbfgs, residual 0.01 (default)", {})):
-            text += run_protocols(p.replace(**over), a.steps, label)[0]
+        text += run_protocols(p, a.steps, "lbfgs, residual 0.01 (default)")[0]
     if a.inputs:
         text += bench_inputs(p, states, repeats=a.repeats) + [""]
     if a.scale16:
-        text += bench_scale16(p, [("lbfgs, residual 0.01", CONFIGS[3][1])], repeats=a.repeats) + [""]
+        text += bench_scale16(p, [("lbfgs, residual 0.01", DEFAULT)], repeats=a.repeats) + [""]
     OUT.mkdir(exist_ok=True)
     (OUT / "minimiser.md").write_text("\n".join(text) + "\n")
     print("\n".join(text))

@@ -41,8 +41,8 @@ p = bm.base_params()
 got = pickle.load(open(os.environ["STATES"], "rb"))
 if got["key"][0] != MODEL_VERSION:
     raise SystemExit(f"the cached states are of model version {got['key'][0]}, this revision is {MODEL_VERSION}")
-q = p.replace(solver_method="lbfgs", solver_residual_rtol=0.01)
-prep = p.replace(solver_method="lbfgs", solver_residual_rtol=1e-3, solver_max_iter=5000)
+q = p.replace(solver_residual_rtol=0.01)
+prep = p.replace(solver_residual_rtol=1e-3, solver_max_iter=5000)
 out = {}
 for name in ("homeostasis", "reconstruction"):
     s0 = mechanics.relax(got["states"][name][-1], prep)[0]

@@ -1,9 +1,10 @@
 """Where the relax iterations go after a link event (docs/performance.md, "Link events").
 
-    python benchmarks/link_events.py HOMEOSTASIS.h5 [--steps 60] [--set NAME=VALUE ...] [-o out.csv]
+    python benchmarks/link_events.py RUN.h5 [--snapshot -1] [--steps 60] [--set NAME=VALUE ...] [-o out.csv]
 
-Continues the homeostasis of HOMEOSTASIS.h5 (its last snapshot and its parameters; the default
-dynamic tissue makes a few link events per step) for ``--steps`` steps of the protocol's own loop
+Continues a homeostasis or a reconstruction from one of its snapshots (``--snapshot``, default the
+last; with its parameters, and after the injury with every injury process on; the default dynamic
+tissue makes a few link events per step) for ``--steps`` steps of the protocol's own loop
 (``protocols._run_phase``) and, at every step, replays the step's relax on copies of its input in
 four ways, each from the same warm start (the neighbour lists with their L-BFGS memory, step factor
 and multipliers):
@@ -57,16 +58,20 @@ def _timed(tissue, params, nl):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("homeostasis", help="a homeostasis file (its last snapshot is continued)")
+    ap.add_argument("run", help="a homeostasis or reconstruction file")
+    ap.add_argument("--snapshot", type=int, default=-1, help="index of the snapshot to continue from")
     ap.add_argument("--steps", type=int, default=60)
     ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE")
     ap.add_argument("--seed", type=int, default=101, help="seed of the continuation's random stream")
     ap.add_argument("-o", "--output", default=None, help="CSV of the per-step rows")
     a = ap.parse_args(argv)
-    run = io.read_run(a.homeostasis)
+    run = io.read_run(a.run)
     over = dict(s.split("=", 1) for s in a.set)
     params = Params.from_dict({**run.params.to_dict(), **over})
-    tissue = run.snapshots[-1].copy()
+    tissue = run.snapshots[a.snapshot].copy()
+    injured = tissue.phase == "reconstruction"
+    cap = params.n_cells_target if (params.cell_population_cap == "always" or
+                                    (params.cell_population_cap == "homeostasis" and not injured)) else None
     before_links = {}
     real_update = events.update_links
 
@@ -79,8 +84,12 @@ def main(argv=None) -> int:
     rows = []
     real_relax = mechanics.relax
 
+    prev = {"n_fibers": tissue.n_fibers, "n_cells": tissue.n_cells}
+
     def relax(t, p, nl=None):
-        row = {"t": t.t, "broken": before_links.get("broken", 0), "formed": before_links.get("formed", 0)}
+        row = {"t": t.t, "broken": before_links.get("broken", 0), "formed": before_links.get("formed", 0),
+               "new_fibres": t.n_fibers - prev["n_fibers"], "new_cells": t.n_cells - prev["n_cells"]}
+        prev.update(n_fibers=t.n_fibers, n_cells=t.n_cells)
         if nl is not None:
             pre = before_links["t"]
             pre.W_cell = mechanics.cell_fiber_strength(pre, p)
@@ -109,8 +118,7 @@ def main(argv=None) -> int:
     try:
         gen = rng.stream(a.seed, "link_events_benchmark", params.stream_key())
         protocols._run_phase(tissue, params.replace(snapshot_every=0.0, snapshot_times=()), gen,
-                             a.steps * params.dt, "homeostasis", False, params.n_cells_target
-                             if params.cell_population_cap != "never" else None, "link events", False)
+                             a.steps * params.dt, tissue.phase, injured, cap, "link events", False)
     finally:
         events.update_links = real_update
         mechanics.relax = real_relax
@@ -119,7 +127,14 @@ def main(argv=None) -> int:
         df.to_csv(a.output, index=False)
     ev = df["broken"] + df["formed"] > 0
     print(f"{len(df)} steps, {int(ev.sum())} with link events (median {df['broken'].median():g} broken, "
-          f"{df['formed'].median():g} formed per step)")
+          f"{df['formed'].median():g} formed per step), {int((df['new_fibres'] > 0).sum())} with new fibres, "
+          f"{int((df['new_cells'] > 0).sum())} with new cells")
+    for label, sel in (("no event of any kind", ~ev & (df["new_fibres"] == 0) & (df["new_cells"] == 0)),
+                       ("link events only", ev & (df["new_fibres"] == 0) & (df["new_cells"] == 0)),
+                       ("new fibres", df["new_fibres"] > 0), ("new cells", df["new_cells"] > 0)):
+        if sel.any():
+            print(f"  {label}: {int(sel.sum())} steps, as-run iterations median {df.loc[sel, 'as_run_it'].median():g}, "
+                  f"mean {df.loc[sel, 'as_run_it'].mean():.1f}")
     cols = ["as_run", "carried", "no_events", "no_events_fresh"]
     summ = pd.DataFrame({c: [df[f"{c}_it"].median(), df[f"{c}_it"].mean(), df[f"{c}_bt"].mean(),
                              1e3 * df[f"{c}_s"].median()] for c in cols},

@@ -46,7 +46,6 @@ PROBES = [  # (label, overrides)
     ("1.5x the fibres", {"n_fibers": 2400}),
     ("cells seeded at t = 0, ordered sums", {"homeostasis_start": "seeded", "pair_count": "ordered"}),
     ("homeostasis 150 t_ref", {"t_homeostasis": 150.0}),
-    ("model version 2's minimiser (projected gradient, energy stall)", {"solver_method": "projected_gradient"}),
 ]
 
 

@@ -48,29 +48,33 @@ def run_one(path: str, over: dict, args, tight_params: Params | None):
                                "snapshot_times": (), **over})
     tight = (tight_params or params).replace(
         nu_f=args.nu_f, P_f=args.P_f, nu_D=args.nu_D, solver_residual_rtol=1e-4, solver_max_iter=5000)
-    lags, steps = [], [0]
+    lags, steps, relax_s, tight_s = [], [0], [0.0], [0.0]
     real = mechanics.relax
 
     def relax(t, p, nl=None):
+        t0 = time.perf_counter()
         out, info = real(t, p, nl)
+        t1 = time.perf_counter()
+        relax_s[0] += t1 - t0
         steps[0] += 1
         if args.tight_every and steps[0] % args.tight_every == 0:
             _, ti = minimiser.relax(t, tight, None)
             lags.append((info.energy - ti.energy) / abs(ti.energy))
+            tight_s[0] += time.perf_counter() - t1
         return out, info
 
     mechanics.relax = relax
     try:
         t0 = time.perf_counter()
         run = protocols.reconstruct(pre, injured, params, seed=1)
-        wall = time.perf_counter() - t0
+        wall = time.perf_counter() - t0 - tight_s[0]  # the run's own time, without the tight relaxes
     finally:
         mechanics.relax = real
     ts = run.timeseries
     it, rho = np.asarray(ts["relax_iterations"][1:]), np.asarray(ts["relax_residual"][1:])
     q = quantifiers.quantify_snapshots(run.snapshots, params)
     last = q[(q["region"] == "wound")].iloc[-1] if "region" in q.columns else q.iloc[-1]
-    return {"wall_s": wall, "iter_median": float(np.median(it)), "iter_mean": float(np.mean(it)),
+    return {"wall_s": wall, "relax_s": relax_s[0], "iter_median": float(np.median(it)), "iter_mean": float(np.mean(it)),
             "at_cap": float(np.mean(it >= params.solver_max_iter)), "rho_max": float(np.nanmax(rho)),
             "rho_above_0.01": float(np.mean(rho > 0.01)),
             "lag_median_pct": 100 * float(np.median(lags)) if lags else np.nan,

@@ -48,16 +48,16 @@ def test_init_relax_info(tmp_path):
 
 
 def test_relax_lbfgs_reaches_the_residual_it_reports(tmp_path):
-    """`ecmfate relax --set solver_method=lbfgs` on a strained state (the raw initial network) stops at
+    """`ecmfate relax` on a strained state (the raw initial network) stops at
     the KKT residual tolerance and reports it; an independent computation of the saved state agrees."""
     from ecmfate.mechanics import stationarity_residual
 
     a, b = tmp_path / "init.h5", tmp_path / "relaxed.h5"
     assert main(["init", "--seed", "4", *SMALL, "-o", str(a)]) == 0
-    rc, out, err = run_cli("relax", a, "--set", "solver_method=lbfgs", "--set", "solver_residual_rtol=0.003",
+    rc, out, err = run_cli("relax", a, "--set", "solver_residual_rtol=0.003",
                            "--set", "solver_max_iter=3000", "-o", b)
     assert rc == 0, err
-    assert "lbfgs" in out and "converged" in out and "residual <= 0.003" in out
+    assert "L-BFGS" in out and "converged" in out and "residual <= 0.003" in out
     reported = float(out.split("relative KKT residual ")[1].split(";")[0])
     run = io.read_run(b)
     assert reported <= 0.003 and run.timeseries["relax_residual"][0] == pytest.approx(reported, rel=1e-2)

@@ -19,7 +19,7 @@ from ecmfate.neighbours import (
     segment_intersections,
     segment_intersections_brute,
 )
-from ecmfate.params import ParameterError, Params, parameter_table
+from ecmfate.params import REMOVED_OPTIONS, ParameterError, Params, RemovedOptionWarning, parameter_table
 from ecmfate.state import Tissue, wrap_angles, wrap_positions
 
 
@@ -55,8 +55,8 @@ def test_from_dict_partial_and_strings():
     ({"dt": "abc"}, "dt"), ({"chi_l": 1.0}, "chi_l"), ({"W_cell_law": "x"}, "W_cell_law"),
     ({"solver_link_accept_factor": 0.3}, "solver_link_accept_factor"),
     ({"solver_link_accept_factor": 1.2}, "solver_link_accept_factor"),
-    ({"solver_residual_force_floor": -1.0}, "solver_residual_force_floor"),
-    ({"solver_newton_settle": 1.5}, "solver_newton_settle"), ({"solver_newton_settle": -0.1}, "solver_newton_settle"),
+    ({"solver_method": "lbfgs"}, "removed parameter name.*'solver_method'"),
+    ({"solver_projection_guard": False, "dt": 0.02}, "removed parameter name.*'solver_projection_guard'"),
 ])
 def test_bad_parameters_name_the_key(bad, word):
     with pytest.raises(ParameterError, match=word):
@@ -71,6 +71,67 @@ def test_misspelt_parameter_suggests():
 def test_json_round_trip():
     p = Params(dt=0.02, chi_l=0.35)
     assert Params.from_json(p.to_json()) == p
+
+
+# the sha256 of Params().stream_key() and of one non-default example's, computed on 52e455a (before
+# issue 29 removed 14 minimiser options): the random streams must not change
+STREAM_KEY_SHA256 = "79ba8e3d05f5ce43800b0e2482b519046d6fdc01b22fc760c95175cb54b9f414"
+STREAM_KEY_EXAMPLE = dict(chi_l=0.35, nu_d=0.1, domain_area=300.0, solver_residual_rtol=0.003, solver_max_iter=3000,
+                          solver_lbfgs_memory=16, solver_kink_smoothing=0.01, solver_link_accept_factor=0.7,
+                          solver_step=2e-3)
+STREAM_KEY_EXAMPLE_SHA256 = "590e500bf954eda3ec3b3a0a7fab6441a76292deda284ce3356b78ab2043ba7a"
+
+
+def test_stream_key_is_the_one_the_streams_were_fixed_with():
+    """Params.stream_key() of the defaults and of a run that sets the minimiser's remaining options is
+    the same string as before the options were removed (its sha256 on 52e455a): the removed names enter
+    it at their values of STREAM_KEY_SOLVER, and "solver_method" as "lbfgs"."""
+    import hashlib
+
+    from ecmfate.params import STREAM_KEY_SOLVER
+
+    def sha(p):
+        return hashlib.sha256(p.stream_key().encode()).hexdigest()
+
+    assert sha(Params()) == STREAM_KEY_SHA256
+    assert sha(Params(**STREAM_KEY_EXAMPLE)) == STREAM_KEY_EXAMPLE_SHA256
+    key = json.loads(Params(**STREAM_KEY_EXAMPLE).stream_key())
+    assert {k: v for k, v in key.items() if k.startswith("solver_")} == {**STREAM_KEY_SOLVER, "solver_method": "lbfgs"}
+    assert set(REMOVED_OPTIONS) - {"solver_residual_force_floor", "solver_projection_guard", "solver_newton_settle",
+                                   "solver_hold_stalled_clusters"} <= set(key)  # the options of versions 3-6
+    assert not set(REMOVED_OPTIONS) & set(Params.names())
+
+
+OLD_FILE = "model_v10_homeostasis.h5"  # written on 52e455a: ecmfate homeostasis --chi-l 0.35 --nu-d 0.1 --seed 2
+#                                        --set domain_area=100 --set t_homeostasis=0.3 --set snapshot_times=
+
+
+def test_a_file_written_before_the_options_were_removed_is_read(capsys):
+    """A file of model version 10 (52e455a) holds the 14 removed minimiser options in its params: they
+    are dropped (at their former defaults, silently), every other parameter is read, and `ecmfate info`
+    summarises it. A file whose run set one of them to another value is read with a warning naming it."""
+    import warnings
+    from pathlib import Path
+
+    from ecmfate.cli import main
+
+    path = Path(__file__).parent / "data" / OLD_FILE
+    with h5py.File(path, "r") as f:
+        raw = json.loads(f.attrs["params"])
+    assert set(REMOVED_OPTIONS) <= set(raw) and all(raw[k] == v for k, v in REMOVED_OPTIONS.items())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        run = io.read_run(path)
+    assert run.params == Params.from_dict({k: v for k, v in raw.items() if k not in REMOVED_OPTIONS})
+    assert (run.params.chi_l, run.params.nu_d, run.params.domain_area, run.params.solver_max_iter) == (0.35, 0.1, 100.0,
+                                                                                                      400)
+    assert len(run.snapshots) == 2 and run.snapshots[-1].n_cells == 5 and len(run.timeseries["t"]) == 3
+    assert main(["info", str(path)]) == 0
+    assert "2 snapshot(s)" in capsys.readouterr().out
+    raw["solver_method"], raw["solver_newton_settle"] = "projected_gradient", 0.0
+    with pytest.warns(RemovedOptionWarning, match=r"solver_method = 'projected_gradient'.*solver_newton_settle = 0\.0"):
+        p = Params.from_json(json.dumps(raw))
+    assert p == run.params
 
 
 # ---------------------------------------------------------------------- state
@@ -327,12 +388,16 @@ def test_io_atomic_on_failure(tmp_path, small_params):
 
 
 def test_docs_name_every_default():
-    """docs/model.md lists every value the paper does not give."""
+    """The table of docs/model.md sec. 7 lists exactly the values the paper does not give (the Params
+    fields of source "default"), each once."""
+    import re
     from pathlib import Path
 
     text = (Path(__file__).resolve().parents[1] / "docs" / "model.md").read_text()
-    missing = [r["name"] for r in parameter_table() if r["source"] == "default" and f"`{r['name']}`" not in text]
-    assert not missing, missing
+    sec7 = text[text.index("## 7. Values the paper does not give"):text.index("## 8. ")]
+    rows = re.findall(r"^\| `([A-Za-z_0-9]+)` \|", sec7, flags=re.M)
+    defaults = [r["name"] for r in parameter_table() if r["source"] == "default"]
+    assert sorted(rows) == sorted(defaults), (sorted(set(defaults) - set(rows)), sorted(set(rows) - set(defaults)))
 
 
 def test_independent_constraint_helper_agrees_with_mechanics(small_params):

@@ -91,12 +91,9 @@ def test_density_smoothing_only_changes_nu_a(p):
 def test_new_options_leave_todays_streams_unchanged():
     d = json.loads(Params().physics_json())
     assert "homeostasis_start" not in d and "density_smoothing_length" not in d
-    # model version 5's two minimiser options (model version 6): at their defaults the random
-    # streams are version 2-4's, so projected_gradient reproduces version 2 bit for bit
-    assert "solver_link_accept_factor" not in d and "solver_residual_force_floor" not in d
-    assert json.loads(Params(solver_residual_force_floor=0.0).physics_json())["solver_residual_force_floor"] == 0.0
-    v2_keys = set(json.loads(Params(solver_method="projected_gradient").physics_json()))
-    assert v2_keys == set(d)
+    # model version 5's minimiser option (model version 6): at its default the physics key is version 2-4's
+    assert "solver_link_accept_factor" not in d
+    assert json.loads(Params(solver_link_accept_factor=0.7).physics_json())["solver_link_accept_factor"] == 0.7
     assert json.loads(Params(homeostasis_start="seeded").physics_json())["homeostasis_start"] == "seeded"
     with pytest.raises(ValueError, match="homeostasis_start"):
         Params(homeostasis_start="grown")
@@ -106,22 +103,20 @@ def test_new_options_leave_todays_streams_unchanged():
 
 def test_minimiser_options_leave_the_random_streams_unchanged():
     """Model version 7: the streams' key holds the minimiser's numerical options at their version
-    3-6 values; default runs keep version 6's key, the method still enters it."""
+    3-6 values (tests/test_core.py pins the key itself)."""
     p = Params()
-    assert p.stream_key() == p.physics_json()  # default runs: version 6's key
-    for over in (dict(solver_residual_rtol=0.003), dict(solver_projection_guard=False), dict(solver_newton_settle=0.0),
-                 dict(solver_max_iter=3000, solver_lbfgs_memory=16), dict(solver_residual_force_floor=0.0)):
+    for over in (dict(solver_residual_rtol=0.003), dict(solver_max_iter=3000, solver_lbfgs_memory=16),
+                 dict(solver_kink_smoothing=0.01, solver_armijo=0.2), dict(solver_link_accept_factor=0.7),
+                 dict(solver_step=2e-3, solver_theta_factor=4.0, solver_max_step=0.1, solver_projection_trigger=0.6)):
         q = Params(**over)
         assert q.physics_json() != p.physics_json()  # a trajectory may change ...
         assert q.stream_key() == p.stream_key()      # ... but not the random numbers
-    pg = Params(solver_method="projected_gradient")
-    assert pg.stream_key() != p.stream_key() and pg.stream_key() == pg.physics_json()  # version 2's key
     assert Params(chi_l=0.2).stream_key() != p.stream_key()  # the model's parameters do enter it
     # the draws themselves: the same initial network under another tolerance, another with chi_l
     a = protocols.initial_network(p, 4)
-    b = protocols.initial_network(Params(solver_residual_rtol=0.003, solver_projection_guard=False), 4)
+    b = protocols.initial_network(Params(solver_residual_rtol=0.003, solver_max_step=0.1), 4)
     assert np.array_equal(a.Y, b.Y) and np.array_equal(a.theta, b.theta) and np.array_equal(a.pairs, b.pairs)
-    assert not np.array_equal(protocols.initial_network(Params(solver_method="projected_gradient"), 4).Y, a.Y)
+    assert not np.array_equal(protocols.initial_network(Params(chi_l=0.2), 4).Y, a.Y)
 
 
 def test_the_neighbour_skin_changes_neither_the_streams_nor_the_trajectory():

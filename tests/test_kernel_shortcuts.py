@@ -11,7 +11,7 @@ import pytest
 from conftest import random_tissue
 
 from ecmfate import mechanics as M
-from ecmfate.mechanics.constraints import _link_clusters, _links_residual, _project
+from ecmfate.mechanics.constraints import PROJECTION_TOL_FACTOR, _project
 from ecmfate.mechanics.energy import (
     ELLIPSE_MARGIN,
     TERM_BLOCK,
@@ -21,6 +21,7 @@ from ecmfate.mechanics.energy import (
     _term,
     directions,
 )
+from ecmfate.mechanics.links import _link_clusters, _links_residual
 from ecmfate.mechanics.neighbour_lists import update_neighbour_lists
 from ecmfate.mechanics.periodic import image, image_scaled
 from ecmfate.params import Params
@@ -229,7 +230,7 @@ def test_energy_start_on_demand_equals_the_input_energy_exactly():
     assert info.energy_start == pytest.approx(M.energy(t, p), rel=1e-12)
     grown = out.copy()  # two cells pushed into each other: the start is projected first
     grown.X[1] = grown.X[0] + [0.95 * (grown.R[0] + grown.R[1]), 0.0]
-    assert M.constraint_violations(grown, p)[0] > p.solver_projection_tol_factor * p.overlap_tol
+    assert M.constraint_violations(grown, p)[0] > PROJECTION_TOL_FACTOR * p.overlap_tol
     _, info2 = M.relax(grown, p)
     assert info2._energy_start is None  # not computed by the minimiser
     E = M.energy(grown, p)
@@ -274,14 +275,9 @@ def test_projection_passes_on_the_link_errors_of_its_result(per_cluster, kick):
 def test_link_kernels_from_shared_directions_equal_their_own_trigonometry():
     """The link errors and the link geometry computed from cos / sin shared with the energy kernel
     (mechanics.energy.directions) equal those computed from theta, bit for bit."""
-    from ecmfate.mechanics.constraints import (
-        NO_DIRS,
-        _links_geometry,
-        _links_geometry_dirs,
-        _links_prepare,
-        _links_residual_dirs,
-    )
     from ecmfate.mechanics.energy import directions
+    from ecmfate.mechanics.links import _links_residual_dirs
+    from ecmfate.mechanics.tangent import NO_DIRS, _links_geometry, _links_geometry_dirs, _links_prepare
 
     p, t = _linked(4)
     rng = np.random.default_rng(1)

@@ -8,6 +8,7 @@ import pytest
 from conftest import random_tissue
 
 from ecmfate import mechanics as M
+from ecmfate.mechanics.constraints import NEWTON_SETTLE, PROJECTION_TOL_FACTOR
 from ecmfate.params import Params
 from ecmfate.state import Tissue, minimal_image, wrap_positions
 
@@ -275,7 +276,7 @@ def test_constraint_violations_and_projection(params):
     assert ov == pytest.approx(rel.max(), rel=1e-12)
     fixed = M.project_constraints(bad, params)
     ov2, le2 = M.constraint_violations(fixed, params)
-    assert ov2 <= params.solver_projection_tol_factor * params.overlap_tol + 1e-12
+    assert ov2 <= PROJECTION_TOL_FACTOR * params.overlap_tol + 1e-12
     assert le2 <= params.link_tol
 
 
@@ -285,8 +286,7 @@ def relaxed(params):
     """A relaxed state: smaller tissue (side 10, 60 fibres, 6 cells) relaxed to stationarity (with 4
     cells the converged minimum leaves the cells clear of every fibre, and the perturbation tests
     below would perturb nothing)."""
-    p = Params(domain_area=100.0, n_fibers=60, N_omega=100, solver_max_iter=3000, solver_energy_rtol=1e-8,
-               solver_residual_rtol=1e-4)
+    p = Params(domain_area=100.0, n_fibers=60, N_omega=100, solver_max_iter=3000, solver_residual_rtol=1e-4)
     t = random_tissue(p, seed=3, n_cells=6)
     out, info = M.relax(t, p)
     return p, t, out, info
@@ -321,7 +321,7 @@ def test_relax_from_perturbed_feasible_state(relaxed):
     pert.Y[free] += rng.normal(0, 3e-2, (len(free), 2))  # at the converged minimum many free fibres sit
     pert.theta[free] += rng.normal(0, 3e-2, len(free))     # just clear of every support: move them into some
     ov, le = M.constraint_violations(pert, p)
-    assert ov <= p.solver_projection_tol_factor * p.overlap_tol and le <= p.solver_projection_trigger * p.link_tol
+    assert ov <= PROJECTION_TOL_FACTOR * p.overlap_tol and le <= p.solver_projection_trigger * p.link_tol
     out, info = M.relax(pert, p)
     assert info.energy_start == pytest.approx(M.energy(pert, p), rel=1e-12)
     assert info.energy <= info.energy_start
@@ -417,7 +417,6 @@ def test_relax_translation_invariance(params, relaxed):
     _assert_shifted(a, b, shift, 1e-9)
     # the warm path to convergence: a perturbed equilibrium (grown, jittered cells)
     p, _, eq, _ = relaxed
-    p = p.replace(solver_energy_atol=0.0)
     pert = eq.copy()
     pert.R *= 1.02
     pert.X += np.random.default_rng(3).normal(0, 1e-3, pert.X.shape)
@@ -437,7 +436,6 @@ def test_relax_is_deterministic(params):
     assert ia == ib
     # reusing neighbour lists built elsewhere does not change the result
     nl = M.build_neighbour_lists(t, p)
-    nl.solver_scale = 1.0
     c, _ = M.relax(t, p, nl)
     assert a.identical_to(c)
 
@@ -453,7 +451,7 @@ def test_relax_reuses_neighbour_lists(relaxed):
     assert info2.neighbour_rebuilds == 0
 
 
-def test_relax_errors(params):
+def test_relax_errors(params, monkeypatch):
     t = _tissue(params, seed=13)
     bad = t.copy()
     bad.X[0, 0] = np.nan
@@ -466,9 +464,11 @@ def test_relax_errors(params):
     # three mutually overlapping cells, zero tolerance, one iteration and one sweep
     cl = t.copy()
     cl.X[:3] = cl.X[0] + np.array([[0.0, 0.0], [0.2, 0.0], [0.1, 0.15]])
-    p0 = params.replace(overlap_tol=0.0, link_tol=0.0, solver_max_iter=1, solver_projection_iter=1)
-    with pytest.raises(M.RelaxError, match="constraints still violated"):
-        M.relax(cl, p0)
+    p0 = params.replace(overlap_tol=0.0, link_tol=0.0, solver_max_iter=1)
+    with monkeypatch.context() as mp:
+        mp.setattr(M.constraints, "PROJECTION_ITER", 1)
+        with pytest.raises(M.RelaxError, match="constraints still violated"):
+            M.relax(cl, p0)
     # an impossible packing: 12 discs of radius 1.6 cover 96.5 > 90.7, the densest packing of a box of side 10
     rng = np.random.default_rng(0)
     L = 10.0
@@ -649,8 +649,8 @@ def test_trial_step_and_directional_match_reference():
 
 
 def test_metric_norm_and_merit_change_match_numpy():
-    from ecmfate.mechanics.minimiser import _merit_change
     from ecmfate.mechanics.stationarity import _metric_norm2
+    from ecmfate.mechanics.steps import _merit_change
 
     rng = np.random.default_rng(7)
     for n, m, p in ((0, 0, 0), (1, 3, 1), (190, 1600, 315), (37, 5, 1201)):
@@ -727,7 +727,7 @@ def test_newton_stall_exit_on_an_inconsistent_loop():
     projection runs all its Newton iterations at the least-squares floor; with it (the lbfgs
     method's per-cluster projection) it stops within a few, at the same floor. On a consistent
     triangle (0.1, 0.1, 0.15) the exit changes nothing: both reach the tolerance identically."""
-    from ecmfate.mechanics.constraints import NEWTON_STALL_RTOL, _link_clusters, _links_offset_residual
+    from ecmfate.mechanics.links import NEWTON_STALL_RTOL, _link_clusters, _links_offset_residual
 
     L, w = 10.0, 12.0 / 1.44
     pairs = np.array([[0, 1], [1, 2], [0, 2]])
@@ -787,12 +787,11 @@ def test_stationarity_twin_hand_cases(params):
     assert gn > 0
 
 
-@pytest.mark.parametrize("method", ["projected_gradient", "lbfgs"])
-def test_stationarity_residual_bounds_the_lsq_twin(relaxed, method):
+def test_stationarity_residual_bounds_the_lsq_twin(relaxed):
     """The minimiser's residual is an upper bound of the exact bounded least-squares KKT residual
     of the twin, small at a converged state and large away from it; relax reports it."""
     p, t0, _, _ = relaxed
-    q = p.replace(solver_method=method, solver_residual_rtol=1e-4, solver_energy_rtol=0.0, solver_energy_atol=0.0)
+    q = p.replace(solver_residual_rtol=1e-4)
     start = M.project_constraints(t0, q)
     rho_s, ref_s = M.stationarity_residual(start, q), M.stationarity_reference(start, q)
     assert ref_s <= rho_s * (1 + 1e-9) + 1e-12
@@ -802,29 +801,26 @@ def test_stationarity_residual_bounds_the_lsq_twin(relaxed, method):
     out, info = M.relax(t0, q)
     rho, ref = M.stationarity_residual(out, q), M.stationarity_reference(out, q)
     assert ref <= rho * (1 + 1e-9) + 1e-12
-    assert info.residual == pytest.approx(rho, rel=0.05, abs=5e-6)  # up to the CG tolerance (solver_cg_rtol)
-    assert ref <= 1e-2 and rho <= (1e-4 if method == "lbfgs" else 1e-2)
+    assert info.residual == pytest.approx(rho, rel=0.05, abs=5e-6)  # up to the CG tolerance (CG_RTOL)
+    assert ref <= 1e-2 and rho <= 1e-4
 
 
 def test_lbfgs_relax_converges_and_is_deterministic(relaxed):
     p, t0, ref_out, ref_info = relaxed
-    q = p.replace(solver_method="lbfgs", solver_residual_rtol=1e-3)
+    q = p.replace(solver_residual_rtol=1e-3)
     a, ia = M.relax(t0, q)
     b, ib = M.relax(t0.copy(), q)
     assert a.identical_to(b) and ia == ib
     assert ia.converged and ia.residual <= 1e-3
     assert M.stationarity_reference(a, q) <= 1e-3
-    assert abs(ia.energy - ref_info.energy) <= 1e-3 * abs(ref_info.energy)  # the PG reference at rtol 1e-8
+    assert abs(ia.energy - ref_info.energy) <= 1e-3 * abs(ref_info.energy)  # the fixture's relax to 1e-4
     ov, le = M.constraint_violations(a, q)
     assert ov <= q.overlap_tol and le <= q.link_tol
-    assert ia.iterations < ref_info.iterations
     # warm path: a growth step with the lists (and the L-BFGS memory) carried over
     g = a.copy()
     g.R = np.cbrt(g.R**3 + 7e-4)
     c, ic = M.relax(g, q, ia.neighbour_lists)
     assert ic.residual <= 1e-3 and ic.neighbour_lists is ia.neighbour_lists
-    with pytest.raises(ValueError, match="solver_method"):
-        M.relax(t0, q.replace(solver_method="newton"))
 
 
 def test_lbfgs_memory_is_carried_only_while_the_link_set_stays(relaxed):
@@ -835,7 +831,7 @@ def test_lbfgs_memory_is_carried_only_while_the_link_set_stays(relaxed):
 
     p, t0, _, _ = relaxed
     assert t0.n_links >= 2
-    q = p.replace(solver_method="lbfgs", solver_residual_rtol=1e-3)
+    q = p.replace(solver_residual_rtol=1e-3)
     a, ia = M.relax(t0, q.replace(solver_residual_rtol=1e-2))
     nl = ia.neighbour_lists
     assert nl.solver_history[1].count > 0
@@ -876,7 +872,7 @@ def test_lbfgs_falls_back_to_the_gradient_when_a_direction_runs_out_of_trials(re
     from ecmfate.mechanics import minimiser
 
     p, t0, _, _ = relaxed
-    q = p.replace(solver_method="lbfgs", solver_residual_rtol=1e-3)
+    q = p.replace(solver_residual_rtol=1e-3)
     a, ia = M.relax(t0, q.replace(solver_residual_rtol=1e-2))
     for growth in (5e-3, 1e-2, 2e-2, 5e-2, 1e-1):  # the first growth at which the usual warm step backtracks
         g = a.copy()
@@ -1008,7 +1004,7 @@ def test_gauss_seidel_trigger_leaves_clusters_within_it_untouched(params):
 def test_two_loop_kernel_matches_reference():
     """The numba L-BFGS two-loop recursion over ring buffers equals the list-based NumPy twin,
     also after the ring has wrapped around."""
-    from ecmfate.mechanics.minimiser import _History, two_loop_reference
+    from ecmfate.mechanics.steps import _History, two_loop_reference
 
     rng = np.random.default_rng(8)
     n, mem = 37, 4
@@ -1030,7 +1026,7 @@ def test_two_loop_kernel_matches_reference():
 def test_long_projection_kernel_matches_reference():
     """Which clusters a trial's projection moved further than LONG_PROJECTION x their step: the
     numba kernel against its NumPy twin, across the periodic boundary, with unlinked fibres (-1)."""
-    from ecmfate.mechanics.minimiser import _long_projections, long_projections_reference
+    from ecmfate.mechanics.steps import _long_projections, long_projections_reference
 
     rng = np.random.default_rng(12)
     L, m, nq = 6.0, 40, 9
@@ -1057,7 +1053,7 @@ def test_long_projection_kernel_matches_reference():
 
 
 def test_lbfgs_step_helpers_match_numpy():
-    from ecmfate.mechanics.minimiser import _scale_fibre_steps, _step_vector
+    from ecmfate.mechanics.steps import _scale_fibre_steps, _step_vector
 
     rng = np.random.default_rng(9)
     L, n, m = 6.0, 5, 7
@@ -1107,9 +1103,6 @@ def test_lbfgs_accepts_link_errors_above_the_trigger_where_a_projection_stalls()
     # version 4's bound: the step does not converge within the cap
     _, old = M.relax(t, p.replace(solver_link_accept_factor=p.solver_projection_trigger))
     assert not old.converged and old.residual > 0.05 and info.energy < old.energy
-    # the projected gradient keeps model version 2's bound, the trigger
-    _, pg = M.relax(t, p.replace(solver_method="projected_gradient"))
-    assert pg.max_link_error <= p.solver_projection_trigger * p.link_tol
 
 
 def test_lbfgs_accepts_a_plain_armijo_decrease_where_the_merit_is_round_off():
@@ -1129,23 +1122,26 @@ def test_lbfgs_accepts_a_plain_armijo_decrease_where_the_merit_is_round_off():
     assert M.stationarity_residual(out, p) <= 1.5 * p.solver_residual_rtol
 
 
-def test_residual_is_absolute_below_the_force_floor():
+def test_residual_is_absolute_below_the_force_floor(monkeypatch):
     """Regression (model version 5): dynamic tissue, nu_f* 0.25, P_f 0.2, nu_D* 1, seed 2, t = 104.55
     of the v4 grid: a degraded network (1280 fibres, 59 links, W = 40) that relaxes to an almost
     force-free state, |grad W_delta|_M from 6.9 to 1e-6. The relative residual stays near 1 there
     (round-off over round-off), and version 4 recorded it for every later step of the job. Relative
-    to max(|grad W_delta|_M, solver_residual_force_floor) the test is absolute below the floor."""
+    to max(|grad W_delta|_M, RESIDUAL_FORCE_FLOOR) the test is absolute below the floor."""
+    from ecmfate.mechanics import stationarity
+
     t = _captured_relax_input("force_free_relax_input")
     p = Params()
     out, info = M.relax(t, p)
     assert info.converged and info.residual <= p.solver_residual_rtol and info.iterations < 150
     _, gX, gY, gth = M.energy_and_gradient(out, p)
     gnorm = math.sqrt(np.sum(gX**2) + np.sum(gY**2) + p.solver_theta_factor * np.sum(gth**2))
-    assert gnorm < p.solver_residual_force_floor  # the stop was absolute
+    assert gnorm < stationarity.RESIDUAL_FORCE_FLOOR == 1.0  # the stop was absolute
     # the twin agrees: the residual relative to the floor, and without it a relative residual ~ 1
     assert M.stationarity_residual(out, p) <= p.solver_residual_rtol
-    assert M.stationarity_residual(out, p.replace(solver_residual_force_floor=0.0)) > 0.3
-    _, old = M.relax(t, p.replace(solver_residual_force_floor=0.0))
+    monkeypatch.setattr(stationarity, "RESIDUAL_FORCE_FLOOR", 0.0)
+    assert M.stationarity_residual(out, p) > 0.3
+    _, old = M.relax(t, p)
     assert old.residual > 0.3
 
 
@@ -1175,34 +1171,66 @@ def test_projection_guard_refactors_a_cluster_whose_pivot_is_round_off(params):
     """Regression (found by the model version 6 grid): regular tissue, nu_f* 1, P_f 0.4, nu_D* 1, seed
     1, the step at t = 43.7 stopped after 3 iterations at residual 257. tests/data/round_off_pivot_state
     is that step's output (190 cells, 1465 fibres, 850 links). A cluster of 22 links on 16 fibres has
-    three exactly redundant links and a nearly singular direction (eigenvalues of J M J^T down to
-    1e-13 of the largest); its Cholesky factor keeps a pivot at round-off level, and the "projected"
-    gradient has M-norm 75 000 against the gradient's 332, which no exact projection can produce.
-    With solver_projection_guard the cluster is factored again with a larger pivot threshold."""
+    three exactly redundant links and a nearly singular direction (singular values of M^1/2 J^T down
+    to 3e-7 of the largest); its first Cholesky factor keeps a pivot at round-off level, and the
+    "projected" gradient has an M-norm 1000 times the gradient's, which no exact projection can
+    produce. The guard of the tangent projection (always on since issue 29; the option
+    solver_projection_guard from model version 8) factors the cluster again with a larger pivot
+    threshold: its result is checked here against a dense twin, the SVD projection that drops the
+    singular directions below 1e-6 of the largest (the ones the re-factored Cholesky drops)."""
+    from ecmfate.mechanics.tangent import NO_DIRS, _links_chol_solve, _links_JM, _links_prepare
+
     t = _captured_relax_input("round_off_pivot_state")
-    q = Params()
-    assert q.solver_projection_guard  # on by default since model version 8
-    p = q.replace(solver_projection_guard=False)
-    assert M.stationarity_residual(t, p) > 100.0  # the garbage projection
-    rho = M.stationarity_residual(t, q)
-    assert rho < 0.1
-    out, info = M.relax(t, q)
-    assert info.converged and info.residual <= q.solver_residual_rtol and info.iterations < 50
-    _, old = M.relax(t, p)
-    assert old.residual > 100.0  # without the guard no step length is accepted from there
-    # where the dense solve is accurate (a nearly flat rhombus, sigma_min ~ 1e-6) the guard changes nothing
-    Y, th, pairs, ell = _rhombus(1e-6)
-    order, starts = M._link_clusters(pairs, 4)
-    w = params.solver_theta_factor
-    rng = np.random.default_rng(3)
-    gY, gth = rng.normal(size=(4, 2)), rng.normal(size=4)
-    res = []
-    for guard in (False, True):
-        a = (gY.copy(), gth.copy(), np.zeros((4, 2)))
-        M._tangent_links(th, pairs, ell, w, *a, 1e-5, 1000, starts, M.DIRECT_MAX_LINKS, guard)
-        res.append(a)
-    for x, y in zip(*res):
-        assert np.array_equal(x, y)
+    p = Params()
+    w = p.solver_theta_factor
+    order, starts = M._link_clusters(t.pairs, t.n_fibers)
+    pairs, ell = t.pairs[order], t.ell[order]
+    _, _, gY, gth = M.energy_and_gradient(t, p, smoothing=p.solver_kink_smoothing)
+    fc = M._fibre_clusters(pairs, starts, t.n_fibers)
+
+    def mnorm(vY, vth):
+        return math.sqrt(np.sum(vY**2) + w * np.sum(vth**2))
+
+    # the kernels' first factorisation, cluster by cluster: which projection removes more than the gradient?
+    pk, pm, P, F, fo, K, ko = _links_prepare(t.theta, pairs, ell, w, starts, M.DIRECT_MAX_LINKS, NO_DIRS, NO_DIRS)
+    b = np.empty((len(pairs), 2))
+    _links_JM(pairs, ell, pk, pm, w, gY, gth, b, 0, len(pairs))
+    bad = []
+    for q in np.flatnonzero(fo >= 0):
+        a0, e0 = starts[q], starts[q + 1]
+        n = 2 * (e0 - a0)
+        mu0 = np.zeros((len(pairs), 2))
+        _links_chol_solve(b, mu0, a0, e0, F[fo[q]:fo[q] + n * n].reshape(n, n), K[ko[q]:ko[q] + n], np.empty(n),
+                          np.empty(n))
+        f = np.flatnonzero(fc == q)
+        if np.sum(mu0[a0:e0] * b[a0:e0]) > (1 + 1e-9) * mnorm(gY[f], gth[f]) ** 2:  # |g|^2 - |g_T|^2 = mu.b > |g|^2
+            bad.append((q, mu0[a0:e0]))
+    assert len(bad) == 1
+    q, mu0 = bad[0]
+    a0, e0 = starts[q], starts[q + 1]
+    f = np.flatnonzero(fc == q)
+    assert (e0 - a0, len(f)) == (22, 16)
+    local = {int(k): i for i, k in enumerate(f)}  # the cluster alone, its fibres renumbered, links in order
+    sub = np.array([[local[int(k)], local[int(m)]] for k, m in pairs[a0:e0]])
+    th, el, g_Y, g_th = t.theta[f], ell[a0:e0], gY[f], gth[f]
+    J = M.links_jacobian_reference(th, sub, el, len(f))
+    g = np.concatenate([g_Y.ravel(), g_th])
+    unguarded = g - J.T @ mu0.ravel()
+    assert mnorm(unguarded[:32].reshape(-1, 2), unguarded[32:]) > 100.0 * mnorm(g_Y, g_th)  # the garbage
+    # the guarded kernel on the cluster against the dense twin
+    s_order, s_starts = M._link_clusters(sub, len(f))
+    assert np.array_equal(s_order, np.arange(22)) and len(s_starts) == 2
+    gY2, gth2, mu = g_Y.copy(), g_th.copy(), np.zeros((22, 2))
+    assert M._tangent_links(th, sub, el, w, gY2, gth2, mu, 1e-5, 1000, s_starts, M.DIRECT_MAX_LINKS) == 0  # no CG
+    rY, rth, _ = M.tangent_projection_reference(th, sub, el, w, g_Y, g_th, rcond=1e-6)
+    assert mnorm(gY2 - rY, gth2 - rth) <= 1e-4 * mnorm(g_Y, g_th)
+    assert mnorm(gY2, gth2) <= mnorm(g_Y, g_th)  # a projection
+    Mw = np.concatenate([np.ones(32), np.full(16, w)])
+    assert np.abs(J @ (Mw * np.concatenate([gY2.ravel(), gth2]))).max() <= 1e-7 * mnorm(g_Y, g_th)  # tangent
+    # and the minimiser from that state: the residual is small, the relax converges
+    assert M.stationarity_residual(t, p) < 0.1
+    out, info = M.relax(t, p)
+    assert info.converged and info.residual <= p.solver_residual_rtol and info.iterations < 50
 
 
 def test_newton_settle_exit_on_a_flattened_loop():
@@ -1211,12 +1239,12 @@ def test_newton_settle_exit_on_a_flattened_loop():
     step: its least-squares floor (max |Psi| ~ 4e-5) lies above the projection target (1.2e-5),
     so Newton without the settle exit creeps along the floor for all 200 iterations and moves
     fibres by almost a fibre length (in the run, raising W by 25 at every trial: 400 iterations
-    per step). With solver_newton_settle's exit (max |Psi| <= half the trigger and an iteration
+    per step). With the settle exit (NEWTON_SETTLE: max |Psi| <= half the trigger and an iteration
     lowering sum |Psi|^2 by less than half) it stops within a few iterations, moves the fibres by
     a few hundredths, and leaves the cluster below the trigger; the dense twin agrees."""
     from pathlib import Path
 
-    from ecmfate.mechanics.constraints import NEWTON_STALL_RTOL, _link_clusters
+    from ecmfate.mechanics.links import NEWTON_STALL_RTOL, _link_clusters
 
     d = np.load(Path(__file__).parent / "data" / "flattened_loop_newton_input.npz")
     Y0, th0, L, w, tol = d["Y"], d["theta"], float(d["L"]), float(d["w_th"]), float(d["tol"])
@@ -1253,7 +1281,7 @@ def _inconsistent_loop():
     step)."""
     from pathlib import Path
 
-    from ecmfate.mechanics.constraints import _link_clusters
+    from ecmfate.mechanics.links import _link_clusters
 
     d = dict(np.load(Path(__file__).parent / "data" / "inconsistent_loop_cluster.npz"))
     order, starts = _link_clusters(d["pairs"], len(d["theta"]))
@@ -1274,7 +1302,7 @@ def test_an_inconsistent_loop_is_marked_and_then_held_at_its_link_errors():
     w, tol = float(d["w_th"]), float(d["tol"])
     trig = float(d["trigger"])
     assert trig == pytest.approx(p.solver_projection_trigger * p.link_tol * p.L_f)
-    assert tol == pytest.approx(p.solver_projection_tol_factor * p.link_tol * p.L_f)
+    assert tol == pytest.approx(PROJECTION_TOL_FACTOR * p.link_tol * p.L_f)
 
     def move(Y, th, Y0, th0):
         return float(np.max(np.hypot(*(Y - Y0).T) + 0.5 * p.L_f * np.abs(th - th0)))
@@ -1284,9 +1312,9 @@ def test_an_inconsistent_loop_is_marked_and_then_held_at_its_link_errors():
     stalled = np.zeros(len(starts) - 1, np.bool_)
     le = M._link_errors_max(Y, th, pairs, ell, L)
     work, le_after, moved = M.constraints._project_cluster_group(Y, th, pairs, ell, L, p, starts, le, trig,
-                                                                p.solver_newton_settle * trig, stalled)
+                                                                NEWTON_SETTLE * trig, stalled)
     assert trig < le < 1.01 * trig
-    assert moved and stalled[0] and le_after > p.solver_newton_settle * trig and work > 1000
+    assert moved and stalled[0] and le_after > NEWTON_SETTLE * trig and work > 1000
     assert move(Y, th, Y0, th0) > 0.1  # the creep
     # held at the rest state's Psi: steps of length h (along the captured one) come back by O(h^2)
     Yr, thr = d["Y_rest"], d["theta_rest"]
@@ -1296,9 +1324,9 @@ def test_an_inconsistent_loop_is_marked_and_then_held_at_its_link_errors():
     for h in (10.0, 30.0, 100.0):  # x the captured step
         Ys, ths = Yr + h * (Y0 - Yr), thr + h * (th0 - thr)
         Y, th = Ys.copy(), ths.copy()
-        nn, _, worst = M.constraints._hold_links_newton(Y, th, pairs, ell, L, w, psi_ref, tol, 200, 1000, starts)
+        nn, _, worst = M.links._hold_links_newton(Y, th, pairs, ell, L, w, psi_ref, tol, 200, 1000, starts)
         assert 1 <= nn <= 3 and worst <= tol
-        rY, rth, rn, rworst = M.constraints.hold_links_newton_reference(Ys, ths, pairs, ell, L, w, psi_ref, tol, 200)
+        rY, rth, rn, rworst = M.links.hold_links_newton_reference(Ys, ths, pairs, ell, L, w, psi_ref, tol, 200)
         assert rn == nn and rworst <= tol
         moves.append(move(Y, th, Ys, ths))
         # PCG to tol / 10 against the dense solve: J is rank-deficient, so the two corrections may
@@ -1325,7 +1353,7 @@ def test_projection_with_held_clusters(params):
     err = np.empty(len(starts) - 1)
     M._cluster_link_errors(Y0, th0, pairs, ell, L, starts, err)
     trig = p.solver_projection_trigger * p.link_tol * p.L_f
-    tol = p.solver_projection_tol_factor * p.link_tol * p.L_f
+    tol = PROJECTION_TOL_FACTOR * p.link_tol * p.L_f
     assert (err > trig).sum() >= 4
     fc = M._fibre_clusters(pairs, starts, t.n_fibers)
     nl = M.update_neighbour_lists(None, t, p)

@@ -49,9 +49,19 @@ SMALL = ["--set", "domain_area=144", "--set", "n_fibers=177", "--set", "N_omega=
 REC = ["--nu-f", "2", "--p-f", "0.5", "--nu-death", "0.5", "--seed", "3"]
 
 
-def run_cli(*args, timeout=120, extra_env=None, cwd=None):
-    """``python -m ecmfate.cli ARGS`` in a real process: (returncode, stdout, stderr)."""
-    proc = subprocess.run([sys.executable, "-m", "ecmfate.cli", *map(str, args)], capture_output=True, text=True,
+def run_cli(*args, timeout=120, extra_env=None, cwd=None, patch=None):
+    """``python -m ecmfate.cli ARGS`` in a real process: (returncode, stdout, stderr). ``patch``
+    ({module: {name: value}}): module constants set in that process before the command runs (the
+    numerical drills break the minimiser with them)."""
+    if patch:
+        code = "import importlib, sys\n" + "".join(
+            f"setattr(importlib.import_module({mod!r}), {name!r}, {value!r})\n"
+            for mod, names in patch.items() for name, value in names.items()) \
+            + "from ecmfate.cli import main\nsys.exit(main())\n"
+        cmd = [sys.executable, "-c", code]
+    else:
+        cmd = [sys.executable, "-m", "ecmfate.cli"]
+    proc = subprocess.run([*cmd, *map(str, args)], capture_output=True, text=True,
                           timeout=timeout, env=env(**(extra_env or {})), cwd=cwd)
     return proc.returncode, proc.stdout, proc.stderr
 
@@ -248,11 +258,12 @@ def test_check_config_accepts_shipped_configs_and_locates_keys(tmp_path):
 # ========================================================== 4. numerical health
 NUMERICAL = [
     # (name, command, extra arguments, text the message must contain, exit code)
-    # cells at R_max after one step (t_g = dt), one minimiser iteration, no projection sweep; R_max
-    # large enough that the intact half's cells then overlap whatever the draws (since model version 7
-    # the two solver options no longer change the random streams, and births alone did not suffice)
+    # cells at R_max after one step (t_g = dt), one minimiser iteration, no projection sweep (the constant
+    # PROJECTION_ITER set to 0 in the process, PATCHES below; the option solver_projection_iter until issue
+    # 29); R_max large enough that the intact half's cells then overlap whatever the draws (since model
+    # version 7 the solver options no longer change the random streams, and births alone did not suffice)
     ("solver_starved_overlap", "reconstruct",
-     ["--set", "solver_max_iter=1", "--set", "solver_projection_iter=0", "--set", "t_g=0.05", "--set", "R_max=1.05"],
+     ["--set", "solver_max_iter=1", "--set", "t_g=0.05", "--set", "R_max=1.05"],
      r"reconstruction failed at t = \d+\.\d{4} t_ref \(step \d+\): relax: constraints still violated .*"
      r"max relative overlap", 3),
     ("link_tol_0", "reconstruct", ["--set", "link_tol=0"],
@@ -267,6 +278,10 @@ NUMERICAL = [
 ]
 
 
+#: module constants set in the drill's process (run_cli's ``patch``)
+PATCHES = {"solver_starved_overlap": {"ecmfate.mechanics.constraints": {"PROJECTION_ITER": 0}}}
+
+
 @pytest.mark.parametrize("name, command, extra, pattern, code", NUMERICAL, ids=[c[0] for c in NUMERICAL])
 def test_numerical_failure_is_one_line_with_time_and_no_output(small, tmp_path, name, command, extra, pattern, code):
     out = tmp_path / "out" / "x.h5"
@@ -276,7 +291,7 @@ def test_numerical_failure_is_one_line_with_time_and_no_output(small, tmp_path, 
         args = ["homeostasis", "--chi-l", "0.1", "--nu-d", "1e-3", "--seed", "1"]
     else:
         args = ["relax", small["rec"]]
-    rc, _, err = run_cli(*args, *SMALL, *extra, "-o", out)
+    rc, _, err = run_cli(*args, *SMALL, *extra, "-o", out, patch=PATCHES.get(name))
     line = one_line_error(rc, err, code=code)
     assert re.search(pattern, line), line
     assert not out.exists() and (not out.parent.exists() or list(out.parent.iterdir()) == [])

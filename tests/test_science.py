@@ -294,6 +294,49 @@ def test_cell_fibre_strength_follows_the_local_alignment():
         np.testing.assert_allclose(snap.W_cell, params.W1, rtol=1e-9)
 
 
+# ====================================================================== the mechanics
+def test_every_step_ends_at_the_constrained_minimum_it_records():
+    """mechanics.relax in the loop: a small homeostasis and reconstruction (every step recorded, a
+    snapshot every 0.5 t_ref). Every recorded relax_residual is <= solver_residual_rtol, or the step is
+    recorded at the iteration cap (rare: here none may be); and, computed here from the saved states
+    rather than read from the record: they satisfy the constraints (all pairs, NumPy), their
+    stationarity residual is the recorded one (and at most the tolerance), their energy is the
+    recorded one, and a further relax of each lowers W by less than 1e-4 of it (docs/reliability.md
+    sec. 7: dropping the relax from protocols._run_phase, or keeping its info but not its state, or
+    capping it at a few iterations, fails this test)."""
+    from conftest import independent_violations
+
+    from ecmfate import mechanics
+
+    params = Params(**SMALL, t_homeostasis=2.0, t_reconstruction=2.0, nu_f=2.0, P_f=0.5, record_every=1,
+                    snapshot_every=0.5, snapshot_times=())
+    hom = protocols.homeostasis(params, seed=4)
+    pre, injured = protocols.injure(hom.snapshots[-1], params)
+    rec = protocols.reconstruct(pre, injured, params, seed=4)
+    rtol, cap = params.solver_residual_rtol, params.solver_max_iter
+    for run, first in ((hom, 0), (rec, 1)):  # the reconstruction's row 0 is the injured state (not relaxed)
+        ts = run.timeseries
+        res, its = np.asarray(ts["relax_residual"])[first:], np.asarray(ts["relax_iterations"])[first:]
+        assert len(res) == (1 if first == 0 else 0) + 40 and np.all(its >= 1)
+        at_cap = its == cap
+        assert np.all((res <= rtol) | at_cap), res[~at_cap].max()
+        assert at_cap.sum() == 0
+        for snap in run.snapshots:
+            rows = np.flatnonzero(np.isclose(ts["t"], snap.t, rtol=0, atol=1e-9))
+            if snap.phase not in ("initial", "homeostasis", "reconstruction") or len(rows) != 1 \
+                    or (run is rec and snap.phase == "homeostasis"):
+                continue
+            row = int(rows[0])
+            ov, le = independent_violations(snap, params)
+            assert ov <= params.overlap_tol and le <= params.link_tol
+            rho = mechanics.stationarity_residual(snap, params)
+            assert rho == pytest.approx(ts["relax_residual"][row], rel=0.05, abs=1e-6) and rho <= rtol * 1.05
+            E = mechanics.energy(snap, params)
+            assert E == pytest.approx(ts["energy"][row], rel=1e-12)
+            again = mechanics.relax(snap, params)[1]
+            assert again.energy >= E - 1e-4 * abs(E)
+
+
 # ====================================================================== paper size
 @pytest.mark.slow
 @pytest.mark.paper

@@ -149,11 +149,7 @@ def _cmd_relax(args):
                  io.provenance(seed=None, source=str(args.input)))
     if args.quiet:
         return
-    if params.solver_method == "lbfgs" or params.solver_energy_rtol == 0.0:
-        stop = f"stops at KKT residual <= {params.solver_residual_rtol:g}"
-    else:
-        stop = f"stops when the energy decrease < {params.solver_energy_rtol:g} |W|"
-    print(f"relaxed ({params.solver_method}, {stop}): {info.iterations} iterations, "
+    print(f"relaxed (L-BFGS, stops at KKT residual <= {params.solver_residual_rtol:g}): {info.iterations} iterations, "
           f"{'converged' if info.converged else 'iteration cap reached'}; energy {info.energy_start:.6g} -> "
           f"{info.energy:.6g}; relative KKT residual {info.residual:.3g}; max overlap {info.max_overlap:.2g}, "
           f"max link error {info.max_link_error:.2g}")

@@ -17,10 +17,11 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import warnings
 from dataclasses import dataclass, field, fields
 from typing import Any, Mapping
 
-__all__ = ["Params", "ParameterError", "parameter_table", "DERIVED_COUNTS"]
+__all__ = ["Params", "ParameterError", "parameter_table", "DERIVED_COUNTS", "REMOVED_OPTIONS", "RemovedOptionWarning"]
 
 
 class ParameterError(ValueError):
@@ -88,109 +89,46 @@ class Params:
                          "'ordered': the paper's literal double sums (pairs and links twice)",
                          "the literal sums double count (model-notes sec. 3.1)")
     # ---------------------------------------------------------------- solver
-    solver_step: float = _d(1e-3, "gradient step tau for positions (length^2 per energy unit)",
-                            "paper says only 'constrained minimisation' (model-notes sec. 4)", symbol="tau")
-    solver_theta_factor: float = _d(12.0 / 1.2**2, "tau_theta = factor * tau (rod mobility 12/L_f^2)",
+    # the options of the minimiser ecmfate.mechanics.relax (L-BFGS, docs/model.md sec. 2.1); its other
+    # numerical constants are module constants of ecmfate.mechanics (issue 29), and REMOVED_OPTIONS below
+    # lists the former options
+    solver_step: float = _d(1e-3, "first step tau of the minimiser (length^2 per energy unit): the L-BFGS "
+                            "initial matrix tau M before the memory holds a pair, and the scaled-gradient step "
+                            "tau M r that replaces a quasi-Newton direction whose line search failed",
+                            "paper says only 'constrained minimisation' (model-notes sec. 4); later steps are "
+                            "scaled by the memory (s.y / y.M y)", symbol="tau")
+    solver_theta_factor: float = _d(12.0 / 1.2**2, "the minimiser's metric M = diag(1, 1, factor) per fibre (tau_theta "
+                                    "= factor * tau, rod mobility 12/L_f^2); also the metric of the KKT residual and "
+                                    "of the link projections",
                                     "tip displacements comparable to centre displacements (model-notes sec. 4)")
     solver_max_step: float = _d(0.05, "cap on any single displacement per iteration (length)",
                                 "safety against the 1/r curvature at fibre tips")
     solver_max_iter: int = _d(400, "maximal number of minimiser iterations per relaxation",
                               "model-notes sec. 4 suggests 200-500")
-    solver_energy_rtol: float = _d(1e-4, "stop when the energy decrease per iteration is below rtol*|W| + atol",
-                                   "stationarity test of the projected-gradient iteration; the fibre network "
-                                   "creeps (glassy landscape: ~1e-5 |W| per iteration for thousands of "
-                                   "iterations), so a tighter value mostly buys creep: at paper size 1e-4 costs "
-                                   "~3 ms per time step, 1e-5 ~25 ms, 1e-6 ~150 ms (mechanics engineer's "
-                                   "benchmark, docs/model.md)")
-    solver_energy_atol: float = _d(1e-6, "absolute part of the stationarity test", "see solver_energy_rtol")
-    solver_projection_iter: int = _d(200, "maximal Gauss-Seidel sweeps of one constraint projection",
-                                     "projection converges in a few sweeps; cap as a safety")
-    # (mechanics engineer) numerics of the projected-gradient minimiser, ecmfate.mechanics.relax
     solver_kink_smoothing: float = _d(0.02, "width delta (in units of d) over which the minimiser rounds the kink "
                                       "of every elementary potential at its support boundary d = g",
                                       "pure numerics: at equilibrium hundreds of pairs sit exactly on a support "
                                       "boundary and plain descent on the exact W stalls there; relax descends on "
-                                      "W_delta (each term changed by at most W~ delta / (4 g)) and returns the "
-                                      "iterate with the lowest exact W. 0: the exact W")
+                                      "W_delta (each term changed by at most W~ delta / (4 g)) to a stationary point "
+                                      "of W_delta. 0: the exact W")
     solver_armijo: float = _d(0.1, "sufficient-decrease constant sigma of the Armijo test "
-                              "W(z') <= W(z) + sigma grad W . (z' - z)",
-                              "pure numerics: with a tiny sigma, long steps that barely lower the energy are "
-                              "accepted and then trip the stall test")
-    solver_step_max_factor: float = _d(16.0, "the step tau may double after each first-try accepted step up "
-                                       "to this factor times solver_step",
-                                       "pure numerics: lets the descent speed up where the energy is smooth; "
-                                       "solver_max_step still caps every displacement")
-    solver_min_step_factor: float = _d(2.0**-20, "backtracking stops (stationary point) when tau falls below "
-                                       "this factor times solver_step", "pure numerics")
-    solver_projection_tol_factor: float = _d(0.01, "projections aim at this fraction of overlap_tol / link_tol",
-                                             "pure numerics: accepted iterates then satisfy the tolerances "
-                                             "with margin")
+                              "W(z') <= W(z) + sigma grad W . (z' - z) (on the Lagrangian merit, or on W_delta)",
+                              "pure numerics: a trial must earn a fixed fraction of its linear prediction; 1e-4 "
+                              "did not change the homeostasis step's iterations (docs/performance.md)")
     solver_projection_trigger: float = _d(0.5, "the link projection runs only when max |Psi| exceeds this "
                                           "fraction of link_tol * L_f",
                                           "pure numerics: hysteresis between trigger and target keeps nearly "
                                           "degenerate link loops from being re-projected (with large moves) at "
                                           "every step")
-    solver_link_accept_factor: float = _d(0.9, "accepted iterates of 'lbfgs' keep max |Psi| within this "
-                                          "fraction of link_tol * L_f (at least solver_projection_trigger; "
-                                          "'projected_gradient' keeps the trigger, model version 2's bound)",
+    solver_link_accept_factor: float = _d(0.9, "accepted iterates keep max |Psi| within this fraction of "
+                                          "link_tol * L_f (at least solver_projection_trigger)",
                                           "pure numerics: a cluster whose projection stalls just above the "
                                           "trigger (a nearly singular loop) must still be acceptable, or every "
                                           "step that moves it fails (the fourth slow window, model version 5)")
-    solver_gs_sweeps: int = _d(50, "Gauss-Seidel sweeps on the links before switching to the Newton projection",
-                               "pure numerics: Gauss-Seidel stalls on redundant link loops (triangles of "
-                               "mutually linked fibres); Newton with CG does not")
-    solver_cg_rtol: float = _d(1e-5, "relative residual of the CG solve that projects the gradient onto the "
-                               "tangent space of the link constraints", "pure numerics")
-    solver_cg_max_iter: int = _d(1000, "cap on CG iterations per linear solve of the link projections",
-                                 "pure numerics (safety)")
-    solver_method: str = _d("lbfgs", "minimiser of relax: 'lbfgs' (limited-memory BFGS on the KKT-reduced "
-                            "gradient with exact per-cluster link multipliers, per-cluster step control and a "
-                            "Lagrangian-merit Armijo test; stops at solver_residual_rtol) or 'projected_gradient' "
-                            "(the reference method; model version 2's default, which stops on an energy stall)",
-                            "pure numerics (issue 12): the paper's agents sit at the constrained minimum, which "
-                            "only 'lbfgs' reaches at an affordable cost; docs/performance.md")
     solver_residual_rtol: float = _d(0.01, "stop when the relative KKT residual |reduced grad W_delta|_M / "
-                                     "|grad W_delta|_M is below this (ecmfate.mechanics.stationarity)",
-                                     "issue 12 target: stationarity to 1 % of the gradient norm; the "
-                                     "projected-gradient method uses it only with solver_energy_rtol = 0 "
-                                     "(otherwise it keeps its energy-stall test, results unchanged)")
-    solver_residual_force_floor: float = _d(1.0, "the KKT residual is taken relative to max(|grad W_delta|_M, "
-                                            "this force): below it the stop is absolute, |reduced grad|_M <= "
-                                            "solver_residual_rtol * floor",
-                                            "pure numerics (model version 5): a tissue that relaxes to an almost "
-                                            "force-free state (degraded networks of the dynamic tissue, W ~ 10-40 "
-                                            "with |grad W| -> 1e-6) has a relative residual near 1 at round-off; "
-                                            "paper-size relaxed states carry |grad W|_M of 200-400")
-    solver_projection_guard: bool = _d(True, "re-factor a link cluster whose dense tangent projection removes "
-                                       "more than the vector's own M-norm from its fibres (impossible for an exact "
-                                       "projection: a Cholesky pivot kept at round-off level), with pivot "
-                                       "thresholds 1e-12 ... 1e-6",
-                                       "pure numerics: on since model version 8 (the v6 grid found a step stopped at "
-                                       "residual 257 by such a pivot; the two slow windows of the v7 grid run with it "
-                                       "on were the Newton creep that solver_newton_settle ends, and met with it off "
-                                       "as well; docs/performance.md)")
-    solver_newton_settle: float = _d(0.5, "the Newton projection of the link clusters above the trigger (per-cluster "
-                                     "projection of 'lbfgs') stops once max |Psi| <= this fraction of the trigger and "
-                                     "an iteration lowers sum |Psi|^2 by less than half (0: only at the target "
-                                     "solver_projection_tol_factor * link_tol * L_f, model versions 4-7)",
-                                     "pure numerics (model version 8): on a nearly inconsistent link loop Newton "
-                                     "creeps along a least-squares floor above the target for all its iterations, "
-                                     "moving fibres by up to a fibre length; the trial is rejected, and every step "
-                                     "of the v7 grid's two slow windows took 400 iterations (docs/performance.md). "
-                                     "Half the trigger keeps the hysteresis below it")
-    solver_hold_stalled_clusters: bool = _d(True, "in the per-cluster projection of 'lbfgs', a link cluster whose "
-                                            "Newton projection ends above its settle level (solver_newton_settle "
-                                            "times the trigger) is, for the rest of the relax, held at the link "
-                                            "errors Psi of the iterate it had then: every trial is projected back "
-                                            "onto that Psi (not onto Psi = 0)",
-                                            "pure numerics (model version 10): on a nearly inconsistent link loop "
-                                            "Psi = 0 has no solution near the iterate, only a least-squares floor, "
-                                            "and a projection towards it moves fibres far at any step length; the "
-                                            "set of the iterate's own Psi passes through it, with the same tangent "
-                                            "space, and a step of length h projects back onto it with a move of "
-                                            "O(h^2). The third and fourth kinds of slow window (v8 and v9 grids, "
-                                            "docs/performance.md)")
-    solver_lbfgs_memory: int = _d(8, "number of (step, gradient change) pairs kept by the 'lbfgs' minimiser",
+                                     "max(|grad W_delta|_M, 1) is below this (ecmfate.mechanics.stationarity)",
+                                     "issue 12 target: stationarity to 1 % of the gradient norm")
+    solver_lbfgs_memory: int = _d(8, "number of (step, gradient change) pairs kept by the L-BFGS minimiser",
                                   "pure numerics: usual L-BFGS range 5-20")
     overlap_tol: float = _d(1e-3, "allowed relative cell overlap (R_i+R_j-|X_i-X_j|)/(R_i+R_j)",
                             "issue 2 default tolerance")
@@ -345,12 +283,11 @@ class Params:
                 raise ParameterError(f"parameter {name!r} must be > 0, got {getattr(self, name)!r}")
         nonneg = ["W0", "W1", "W_ff", "c1", "nu_d", "nu_f", "nu_R", "nu_D", "nu_a", "rho_g", "rho0",
                   "rho_R_star", "d0_sph", "m_sph", "t_homeostasis", "t_reconstruction", "n_fibers",
-                  "overlap_tol", "link_tol", "neighbour_skin", "snapshot_every", "density_smoothing_length",
-                  "solver_residual_force_floor"]
+                  "overlap_tol", "link_tol", "neighbour_skin", "snapshot_every", "density_smoothing_length"]
         for name in nonneg:
             if not getattr(self, name) >= 0:
                 raise ParameterError(f"parameter {name!r} must be >= 0, got {getattr(self, name)!r}")
-        for name in ("chi_l", "P_f", "initial_link_fraction", "solver_newton_settle"):
+        for name in ("chi_l", "P_f", "initial_link_fraction"):
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
                 raise ParameterError(f"parameter {name!r} must lie in [0, 1], got {v!r}")
@@ -477,28 +414,23 @@ class Params:
 
     #: options added after the random streams were fixed: they enter :meth:`physics_json` only
     #: when they differ from their default, so that adding them changed no trajectory
-    ADDED_OPTIONS = ("homeostasis_start", "density_smoothing_length", "diamond_links", "solver_link_accept_factor",
-                     "solver_residual_force_floor", "solver_projection_guard", "solver_newton_settle",
-                     "solver_hold_stalled_clusters")
+    ADDED_OPTIONS = ("homeostasis_start", "density_smoothing_length", "diamond_links", "solver_link_accept_factor")
 
     def stream_key(self) -> str:
         """The key of the random streams (:func:`ecmfate.rng.stream`): :meth:`physics_json` with the
-        minimiser's numerical options (every ``solver_*`` but ``solver_method``) held at
-        :data:`STREAM_KEY_SOLVER`, the values they had when the streams were fixed, and those added
-        since left out. They decide how closely each step reaches its constrained minimum, not the
-        model: a run with a tighter tolerance or another safeguard draws the same random numbers as
-        the default run, so that a difference between the two is the minimiser's and not another
-        sample's (model version 7; before it, a tolerance changed every draw). The Verlet skin of the
-        neighbour lists is held too (at 0.3, model version 8): the sorted lists make a trajectory
-        independent of it (tests/test_diagnostics.py). Default runs keep their streams."""
-        d = json.loads(self.physics_json())
+        minimiser's options (every ``solver_*``) left out and, in their place, :data:`STREAM_KEY_SOLVER`,
+        the options and values the key held when the streams were fixed (model versions 3-6), and
+        ``"solver_method": "lbfgs"`` (the option that chose the minimiser until issue 29). They decide
+        how closely each step reaches its constrained minimum, not the model: a run with a tighter
+        tolerance draws the same random numbers as the default run, so that a difference between the
+        two is the minimiser's and not another sample's (model version 7; before it, a tolerance changed
+        every draw). The Verlet skin of the neighbour lists is held too (at 0.3, model version 8): the
+        sorted lists make a trajectory independent of it (tests/test_diagnostics.py). Default runs keep
+        their streams (the key is the same string as before issue 29; tests/test_core.py pins it)."""
+        d = {k: v for k, v in json.loads(self.physics_json()).items() if not k.startswith("solver_")}
         d["neighbour_skin"] = STREAM_KEY_SKIN
-        for k in list(d):
-            if k.startswith("solver_") and k != "solver_method":
-                if k in STREAM_KEY_SOLVER:
-                    d[k] = STREAM_KEY_SOLVER[k]
-                else:
-                    del d[k]
+        d.update(STREAM_KEY_SOLVER)
+        d["solver_method"] = "lbfgs"
         return json.dumps(d, sort_keys=True)
 
     @classmethod
@@ -507,10 +439,16 @@ class Params:
 
     @classmethod
     def from_dict(cls, values: Mapping[str, Any] | None = None, **overrides) -> "Params":
-        """Build from a (partial) mapping: missing names take defaults, unknown names are refused."""
+        """Build from a (partial) mapping: missing names take defaults, unknown names are refused (a
+        removed minimiser option, :data:`REMOVED_OPTIONS`, with its own message)."""
         merged = dict(values or {})
         merged.update(overrides)
         known = {f.name: f for f in fields(cls)}
+        removed = sorted(set(merged) & set(REMOVED_OPTIONS))
+        if removed:
+            raise ParameterError("removed parameter name(s): " + ", ".join(map(repr, removed)) + " (issue 29: relax "
+                                 "has one minimiser, L-BFGS, and these are constants of ecmfate.mechanics now; "
+                                 "docs/model.md sec. 2.1)")
         unknown = sorted(set(merged) - set(known))
         if unknown:
             import difflib
@@ -540,16 +478,50 @@ class Params:
 
     @classmethod
     def from_json(cls, text: str) -> "Params":
+        """Parameters as written to a file (:meth:`to_json`). A file written before issue 29 also holds
+        the removed minimiser options (:data:`REMOVED_OPTIONS`): they are dropped, silently where they
+        hold the value every default run had, with a :class:`RemovedOptionWarning` naming them where
+        the run set another (a run the minimiser of today would not reproduce)."""
         try:
             values = json.loads(text)
         except json.JSONDecodeError as exc:
             raise ParameterError(f"parameters are not valid JSON: {exc}") from None
         if not isinstance(values, dict):
             raise ParameterError("parameters JSON must be an object")
+        changed = []
+        for name in sorted(set(values) & set(REMOVED_OPTIONS)):
+            value = values.pop(name)
+            if value != REMOVED_OPTIONS[name]:
+                changed.append(f"{name} = {value!r} (today: {REMOVED_OPTIONS[name]!r})")
+        if changed:
+            warnings.warn("parameters: the run set minimiser options removed in issue 29, which this ecmfate "
+                          "ignores: " + ", ".join(changed), RemovedOptionWarning, stacklevel=2)
         return cls.from_dict(values)
 
 
 _DEFAULTS = {f.name: f.default for f in fields(Params)}
+
+
+class RemovedOptionWarning(UserWarning):
+    """A file's parameters set a removed option (:data:`REMOVED_OPTIONS`) to another value than today's."""
+
+
+#: the minimiser options removed in issue 29 (one minimiser, few options), each with the value every
+#: default run had (today's behaviour): ``solver_method`` chose between L-BFGS and the projected
+#: gradient of model version 2, whose own options (``solver_energy_rtol``, ``solver_energy_atol``,
+#: ``solver_step_max_factor``) went with it; the others are module constants of ecmfate.mechanics now
+#: (``solver_min_step_factor``: minimiser.MIN_STEP_FACTOR; ``solver_projection_iter``,
+#: ``solver_projection_tol_factor``, ``solver_gs_sweeps``, ``solver_cg_rtol``, ``solver_cg_max_iter``,
+#: ``solver_newton_settle``: PROJECTION_ITER ... NEWTON_SETTLE of the projections;
+#: ``solver_residual_force_floor``: stationarity.RESIDUAL_FORCE_FLOOR), and the two safeguards
+#: ``solver_projection_guard`` and ``solver_hold_stalled_clusters`` always act. Files that hold them are
+#: still read (:meth:`Params.from_json`); ``from_dict`` (the command line, config files) refuses them.
+REMOVED_OPTIONS = {
+    "solver_method": "lbfgs", "solver_energy_rtol": 1e-4, "solver_energy_atol": 1e-6, "solver_step_max_factor": 16.0,
+    "solver_min_step_factor": 2.0**-20, "solver_projection_iter": 200, "solver_projection_tol_factor": 0.01,
+    "solver_gs_sweeps": 50, "solver_cg_rtol": 1e-5, "solver_cg_max_iter": 1000, "solver_residual_force_floor": 1.0,
+    "solver_projection_guard": True, "solver_newton_settle": 0.5, "solver_hold_stalled_clusters": True,
+}
 
 #: the minimiser options in the random streams' key of model versions 3-6, at their values there
 #: (:meth:`Params.stream_key` holds them at these, whatever a run sets)

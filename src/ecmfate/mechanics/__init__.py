@@ -19,18 +19,17 @@ pairs out of the fibre-fibre repulsion.
 Constraints (paper eqs. Phi, P): cells do not overlap, |X_i - X_j| >= R_i + R_j, and every
 link keeps its attachment point, Psi_km = Y_k + ell_km omega_k - Y_m - ell_mk omega_m = 0.
 
-Minimiser (:func:`relax`): projected gradient with an Armijo line search. One iteration takes
-a step z - tau M g (mobility M = 1 for positions, solver_theta_factor for angles; every agent's
-displacement capped at solver_max_step), where g is the gradient with its component along the
-link constraints removed (tangent-space projection, block-diagonal PCG over the clusters of
-linked fibres), projects the trial back onto the constraints by nonlinear Gauss-Seidel sweeps
-(SHAKE / position-based-dynamics style; Newton-PCG when a nearly degenerate loop of links makes
-the sweeps stall), and accepts it only on sufficient decrease; otherwise tau is halved. The
-descent runs on W_delta, W with the kink of every elementary term at its support boundary
-rounded over a width delta = solver_kink_smoothing (a Huber function, see :func:`_term`): at
-equilibrium hundreds of pairs sit exactly on a support boundary, where descent on W itself
-stalls with a vanishing step. The iterate with the lowest exact W is returned. See
-:func:`relax` for the stopping rule and the fixed-point (KKT) property.
+Minimiser (:func:`relax`): L-BFGS on the KKT-reduced gradient (the gradient with its components
+along the link constraints and the touching cells' contacts removed), in the mobility metric
+M = diag(1, 1, solver_theta_factor) per fibre. Each trial step (every agent's displacement capped at
+solver_max_step) is projected back onto the constraints by nonlinear Gauss-Seidel sweeps
+(SHAKE / position-based-dynamics style; a Newton projection where a nearly degenerate loop of
+links makes the sweeps stall) and accepted on an Armijo test. The descent runs on W_delta, W with
+the kink of every elementary term at its support boundary rounded over a width
+delta = solver_kink_smoothing (a Huber function, see :func:`_term`): at equilibrium hundreds of
+pairs sit exactly on a support boundary, where descent on W itself stalls with a vanishing step.
+It stops at a relative KKT residual <= solver_residual_rtol (:mod:`.stationarity`). See
+:func:`relax` and :func:`~.minimiser._loop_lbfgs`.
 
 Numba kernels run over Verlet neighbour lists (:class:`NeighbourLists`); every kernel has a
 NumPy twin (``*_reference``) over all pairs that the tests compare it with. Pair lists are kept
@@ -38,49 +37,29 @@ sorted so that the summation order, hence every result, depends only on the set 
 pairs and not on where the agents sit in the box (bit-identical after rebuilds, and translation
 invariant up to rounding of the positions themselves).
 
-Package layout (one file per concern): :mod:`.neighbour_lists` (Verlet lists shared by all),
-:mod:`.energy` (W, its gradient, the NumPy twin), :mod:`.strength` (the cell-fibre strength law),
-:mod:`.constraints` (projections and their twins), :mod:`.minimiser` (:func:`relax`).
+Package layout (one file per concern, each kernel's NumPy twin in its module): :mod:`.neighbour_lists`
+(Verlet lists shared by all), :mod:`.energy` (W, its gradient), :mod:`.strength` (the cell-fibre
+strength law), :mod:`.links` (link errors, clusters, the link projections), :mod:`.tangent` (the
+tangent projection: J M J^T per cluster), :mod:`.constraints` (the cell projection and the projection
+of a trial), :mod:`.stationarity` (the KKT residual, the stopping test), :mod:`.steps` (the kernels of
+one iteration), :mod:`.minimiser` (:func:`relax`). The numerical constants (module constants, the
+options of Params until issue 29) are documented where they are used and in docs/model.md sec. 2.1.
 """
 
 from __future__ import annotations
 
 from .constraints import (  # noqa: F401
-                          DIRECT_MAX_LINKS,
+                          GS_SWEEPS,
+                          NEWTON_SETTLE,
+                          PROJECTION_ITER,
+                          PROJECTION_TOL_FACTOR,
                           _cell_overlaps,
-                          _cluster_link_errors,
-                          _cluster_links,
-                          _clusters_above,
-                          _link_clusters,
-                          _link_error,
-                          _link_errors_max,
-                          _links_chol_solve,
-                          _links_factor,
-                          _links_geometry,
-                          _links_JM,
-                          _links_JT,
-                          _links_offset_residual,
-                          _links_pcg,
-                          _links_prepare,
-                          _links_residual,
-                          _links_solve,
-                          _links_update,
                           _project,
                           _project_cells_kernel,
-                          _project_links_gs,
-                          _project_links_newton,
-                          _tangent_links,
-                          _tangent_links_prepared,
                           _violations,
                           constraint_violations,
-                          link_clusters_reference,
-                          links_jacobian_reference,
-                          links_residual_reference,
                           project_cells_reference,
                           project_constraints,
-                          project_links_gs_reference,
-                          project_links_newton_reference,
-                          tangent_projection_reference,
 )
 from .energy import (  # noqa: F401
                           _check_smoothing,
@@ -96,17 +75,32 @@ from .energy import (  # noqa: F401
                           energy_and_gradient_reference,
                           energy_terms,
 )
+from .links import (  # noqa: F401
+                          NEWTON_STALL_RTOL,
+                          _cluster_link_errors,
+                          _cluster_links,
+                          _clusters_above,
+                          _link_clusters,
+                          _link_error,
+                          _link_errors_max,
+                          _links_offset_residual,
+                          _links_residual,
+                          _project_links_gs,
+                          _project_links_newton,
+                          link_clusters_reference,
+                          links_jacobian_reference,
+                          links_residual_reference,
+                          project_links_gs_reference,
+                          project_links_newton_reference,
+)
 from .minimiser import (  # noqa: F401
+                          MIN_STEP_FACTOR,
                           RelaxError,
                           RelaxInfo,
-                          _directional,
                           _fibre_clusters,
                           _finite,
-                          _trial_step,
                           _warm_mu,
-                          directional_reference,
                           relax,
-                          trial_step_reference,
 )
 from .neighbour_lists import (  # noqa: F401
                           NeighbourLists,
@@ -121,8 +115,32 @@ from .neighbour_lists import (  # noqa: F401
                           max_displacement_reference,
                           update_neighbour_lists,
 )
-from .stationarity import _contact_nnls, _residual, stationarity_reference, stationarity_residual  # noqa: F401
+from .stationarity import (  # noqa: F401
+                          RESIDUAL_FORCE_FLOOR,
+                          _contact_nnls,
+                          _residual,
+                          stationarity_reference,
+                          stationarity_residual,
+)
+from .steps import _directional, _trial_step, directional_reference, trial_step_reference  # noqa: F401
 from .strength import _nematic_sums, cell_fiber_strength, cell_fiber_strength_reference  # noqa: F401
+from .tangent import (  # noqa: F401
+                          CG_MAX_ITER,
+                          CG_RTOL,
+                          DIRECT_MAX_LINKS,
+                          _links_chol_solve,
+                          _links_factor,
+                          _links_geometry,
+                          _links_JM,
+                          _links_JT,
+                          _links_pcg,
+                          _links_prepare,
+                          _links_solve,
+                          _links_update,
+                          _tangent_links,
+                          _tangent_links_prepared,
+                          tangent_projection_reference,
+)
 
 __all__ = [
     "NeighbourLists", "RelaxInfo", "RelaxError",

@@ -81,8 +81,9 @@ class NeighbourLists:
     build); :func:`update_neighbour_lists` rebuilds them when that fails. ``rebuilds`` counts
     the builds.
 
-    The object also carries the warm start of :func:`relax`: the last step scale
-    (``solver_scale``) and link multipliers (``solver_mu``, keyed by the link pairs).
+    The object also carries the warm start of :func:`relax`: the link multipliers (``solver_mu``,
+    keyed by the link pairs), the L-BFGS memory and its scale (``solver_history``, ``solver_gamma``)
+    and the link clusters (``solver_clusters``).
     """
 
     cell_fibre: np.ndarray
@@ -94,7 +95,6 @@ class NeighbourLists:
     box_length: float
     key: tuple
     rebuilds: int = 1
-    solver_scale: float = 1.0
     solver_mu: tuple = field(default_factory=lambda: (np.zeros((0, 2), np.int64), np.zeros((0, 2))), repr=False)
     solver_history: tuple = field(default=((0, 0, b"", b""), ()), repr=False)
     solver_gamma: float = 0.0

@@ -10,7 +10,7 @@ support edge g contributes any fraction alpha in [0, 1] of its inside gradient. 
     rho = min_{mu, lambda >= 0, alpha in [0,1]} |grad W + J^T mu + A lambda|_M / max(|grad W_delta|_M, F0),
 
 with the mobility metric |v|_M^2 = |v_X|^2 + |v_Y|^2 + solver_theta_factor |v_theta|^2 (the one the
-minimiser steps in), F0 = solver_residual_force_floor (below that total force the test is
+minimiser steps in), F0 = RESIDUAL_FORCE_FLOOR (below that total force the test is
 absolute: a tissue that relaxes to an almost force-free state would otherwise read rho ~ 1 at
 round-off), elementary terms with |g - d| < delta = solver_kink_smoothing counted as on
 the edge, and cells "touching" when their relative gap (|X_i - X_j| - R_i - R_j)/(R_i + R_j) is
@@ -37,12 +37,19 @@ from numba import njit
 
 from ..params import Params
 from ..state import Tissue, minimal_image
-from .constraints import DIRECT_MAX_LINKS, _link_clusters, _tangent_links, _tangent_links_prepared
 from .energy import _eval, _factors, energy_and_gradient_reference
+from .links import _link_clusters
 from .neighbour_lists import NeighbourLists, update_neighbour_lists
 from .periodic import image
 from .strength import cell_fiber_strength_reference
+from .tangent import CG_MAX_ITER, CG_RTOL, DIRECT_MAX_LINKS, _tangent_links, _tangent_links_prepared
 
+#: the KKT residual is taken relative to max(|grad W_delta|_M, this force): below it the stop is absolute,
+#: |reduced grad|_M <= solver_residual_rtol * RESIDUAL_FORCE_FLOOR (model version 5; a Params option
+#: until issue 29). A tissue that relaxes to an almost force-free state (degraded networks of the
+#: dynamic tissue, W ~ 10-40 with |grad W_delta|_M -> 1e-6) has a relative residual near 1 at round-off
+#: (tests/data/force_free_relax_input.npz); paper-size relaxed states carry |grad W_delta|_M of 200-400
+RESIDUAL_FORCE_FLOOR = 1.0
 
 @njit(cache=True)
 def _metric_norm2(aX, aY, ath, w):
@@ -128,11 +135,9 @@ def _residual(X, R, Y, th, gX, gY, gth, pairs, ell, starts, L, params: Params, n
     if len(pairs):
         gTY, gTth = gY.copy(), gth.copy()
         if prepared is not None:  # geometry and factors of _links_prepare at th
-            _tangent_links_prepared(pairs, ell, w, gTY, gTth, mu, params.solver_cg_rtol, params.solver_cg_max_iter,
-                                    starts, *prepared, params.solver_projection_guard)
+            _tangent_links_prepared(pairs, ell, w, gTY, gTth, mu, CG_RTOL, CG_MAX_ITER, starts, *prepared)
         else:
-            _tangent_links(th, pairs, ell, w, gTY, gTth, mu, params.solver_cg_rtol, params.solver_cg_max_iter,
-                           starts, max_direct, params.solver_projection_guard)
+            _tangent_links(th, pairs, ell, w, gTY, gTth, mu, CG_RTOL, CG_MAX_ITER, starts, max_direct)
     else:
         gTY, gTth = gY, gth
     rX = np.empty_like(gX)
@@ -141,7 +146,7 @@ def _residual(X, R, Y, th, gX, gY, gth, pairs, ell, starts, L, params: Params, n
     else:
         rX[:] = gX
     rn2 = _metric_norm2(rX, gTY, gTth, w)
-    gn2 = max(gn2, params.solver_residual_force_floor**2)  # near-force-free states: an absolute stop
+    gn2 = max(gn2, RESIDUAL_FORCE_FLOOR**2)  # near-force-free states: an absolute stop
     rho = math.sqrt(rn2 / gn2) if gn2 > 0.0 else 0.0
     return rho, rX, gTY, gTth
 
@@ -272,7 +277,7 @@ def stationarity_reference(tissue: Tissue, params: Params, band: float | None = 
     sq[2 * n + 2 * m:] = math.sqrt(w)
     _, gdX, gdY, gdth = energy_and_gradient_reference(tissue, params, smoothing=params.solver_kink_smoothing)
     gd = np.concatenate([gdX.ravel(), gdY.ravel(), gdth])
-    denom = max(float(np.linalg.norm(sq * gd)), params.solver_residual_force_floor)
+    denom = max(float(np.linalg.norm(sq * gd)), RESIDUAL_FORCE_FLOOR)
     if denom == 0.0:
         return 0.0
     if not cols:
