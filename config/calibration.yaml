@@ -22,7 +22,7 @@
 calibration:
   seeds: [1, 2, 3]
   screen: true          # true: every variant runs seeds[0] only, except the `confirm` variants
-  confirm: []           # filled in from the screen (docs/model.md sec. 6.6)
+  confirm: [v10, pf_never_s2, pf_never_s4, pf_never_s8]   # the screen's best and version 10 (docs/model.md sec. 6.6)
   region: wound         # region of the quantifiers in the summary (wound | domain)
   base: {}              # overrides shared by every variant
 
@@ -38,28 +38,34 @@ calibration:
     regular_Pf05: {tissue: regular, nu_f: 0.25, P_f: 0.5, nu_D: 0.5, figure: "Fig. 5: scar at large P_f"}
 
   variants:
-    # --- today's defaults: every diamond's four vertex crossings linked at birth, the cap in both phases
-    baseline: {set: {}, note: "today's defaults: diamonds always linked, cell cap in both phases"}
+    # Every variant names all three choices explicitly, so that it means the same whatever the defaults.
+    # --- model version 10's defaults: every diamond's four vertex crossings linked at birth, the cap in
+    #     both phases, the raw PIC densities
+    v10: {set: {diamond_links: always, cell_population_cap: always, density_smoothing_length: 0.0},
+          note: "model version 10: diamonds always linked, cell cap in both phases"}
     # --- the diamonds' vertex links with probability P_f ...
-    pf:        {set: {diamond_links: P_f}, note: "vertex links at P_f; cap in both phases"}
-    # ... with the cap during the homeostasis only (N_a = 190 before the cut, nu_a(X) alone after it)
-    pf_hcap:   {set: {diamond_links: P_f, cell_population_cap: homeostasis},
-                note: "vertex links at P_f; cap before the cut only"}
+    pf:        {set: {diamond_links: P_f, cell_population_cap: always, density_smoothing_length: 0.0},
+                note: "vertex links at P_f; cap in both phases"}
+    # ... with the cap during the homeostasis only (N_a = 190 before the cut, nu_a(X) alone after it).
+    # pf_hcap (the same without smoothing) was pruned after its first case: moderate_I overfilled to
+    # N_E 4.42 (380 cells in the wound against 86 before; a 1045 s job).
     pf_hcap_s4: {set: {diamond_links: P_f, cell_population_cap: homeostasis, density_smoothing_length: 4.0},
                  note: "vertex links at P_f; cap before the cut only; densities smoothed over 4"}
-    # ... with nu_a(X) alone in both phases, on smoothed densities (unsmoothed: ~650 cells, not run)
+    # ... with nu_a(X) alone in both phases, on smoothed densities (unsmoothed: ~650 cells, not run).
+    # pf_never_s2 is model version 11's default.
     pf_never_s2: {set: {diamond_links: P_f, cell_population_cap: never, density_smoothing_length: 2.0},
-                  note: "vertex links at P_f; nu_a(X) alone; smoothing 2"}
+                  note: "vertex links at P_f; nu_a(X) alone; smoothing 2 (model version 11)"}
     pf_never_s4: {set: {diamond_links: P_f, cell_population_cap: never, density_smoothing_length: 4.0},
-                  note: "vertex links at P_f; nu_a(X) alone; smoothing 4 (the lead)"}
+                  note: "vertex links at P_f; nu_a(X) alone; smoothing 4"}
     pf_never_s8: {set: {diamond_links: P_f, cell_population_cap: never, density_smoothing_length: 8.0},
                   note: "vertex links at P_f; nu_a(X) alone; smoothing 8"}
     # ... on a 19 x 19 PIC grid (N_Omega = 361, not the paper's 1444)
-    pf_never_N361: {set: {diamond_links: P_f, cell_population_cap: never, N_omega: 361},
+    pf_never_N361: {set: {diamond_links: P_f, cell_population_cap: never, density_smoothing_length: 0.0,
+                          N_omega: 361},
                     note: "vertex links at P_f; nu_a(X) alone; no smoothing; N_Omega 361"}
     pf_never_s4_N361: {set: {diamond_links: P_f, cell_population_cap: never, density_smoothing_length: 4.0,
                              N_omega: 361},
                        note: "vertex links at P_f; nu_a(X) alone; smoothing 4; N_Omega 361"}
     # --- the control of the lead: the same population rule with the diamonds always linked
-    never_s4: {set: {cell_population_cap: never, density_smoothing_length: 4.0},
+    never_s4: {set: {diamond_links: always, cell_population_cap: never, density_smoothing_length: 4.0},
                note: "diamonds always linked; nu_a(X) alone; smoothing 4"}

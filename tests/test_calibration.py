@@ -30,18 +30,20 @@ SMALL = {"seeds": [1, 2], "screen": True, "confirm": ["a"],
 def test_paper_calibration_plan():
     """config/calibration.yaml as shipped: every variant screened with seed 1, `confirm` with all seeds."""
     jobs = planned_jobs(ROOT, "calibration", "--forceall")
-    homeostases, rec = set(), 0
+    homeostases, rec, unshared = set(), 0, 0
     for name, v in CAL["variants"].items():
         seeds = CAL["seeds"] if (not CAL["screen"] or name in CAL.get("confirm", [])) else CAL["seeds"][:1]
         cases = v.get("cases") or list(CAL["cases"])
         # one homeostasis per tissue, seed and set of overrides the homeostasis reads (shared by variants)
         hom_key = tuple(sorted((k, str(x)) for k, x in (v.get("set") or {}).items()
                                if Params.stage_of(k) in ("homeostasis", "output")))
-        homeostases |= {(hom_key, CAL["cases"][c]["tissue"], s) for c in cases for s in seeds}
+        mine = {(hom_key, CAL["cases"][c]["tissue"], s) for c in cases for s in seeds}
+        homeostases |= mine
+        unshared += len(mine)
         rec += len(seeds) * len(cases)
     hom = len(homeostases)
     assert jobs["cal_homeostasis"] == hom == jobs["cal_injure"] and jobs["cal_reconstruct"] == rec
-    assert CAL["screen"] and hom < sum(1 for _ in CAL["variants"]) * 3  # some variants share their homeostases
+    assert CAL["screen"] and hom < unshared  # some variants share their homeostases
     assert jobs["cal_summary"] == 1 and jobs["cal_figure"] == 1
     assert "reconstruct" not in jobs and "homeostasis" not in jobs  # the main grid is not touched
     assert len(CAL["seeds"]) >= 3 and {"fig3_I", "fig3_II", "fig4_I", "fig4_II", "regular_Pf0", "moderate_I"} <= set(

@@ -82,10 +82,16 @@ STREAM_KEY_EXAMPLE = dict(chi_l=0.35, nu_d=0.1, domain_area=300.0, solver_residu
 STREAM_KEY_EXAMPLE_SHA256 = "590e500bf954eda3ec3b3a0a7fab6441a76292deda284ce3356b78ab2043ba7a"
 
 
+#: the three choices model version 11 changed, at their version 10 values
+MODEL_V10 = dict(diamond_links="always", cell_population_cap="always", density_smoothing_length=0.0)
+
+
 def test_stream_key_is_the_one_the_streams_were_fixed_with():
-    """Params.stream_key() of the defaults and of a run that sets the minimiser's remaining options is
-    the same string as before the options were removed (its sha256 on 52e455a): the removed names enter
-    it at their values of STREAM_KEY_SOLVER, and "solver_method" as "lbfgs"."""
+    """Params.stream_key() of model version 10's defaults and of a run that sets the minimiser's
+    remaining options is the same string as before the options were removed (its sha256 on 52e455a):
+    the removed names enter it at their values of STREAM_KEY_SOLVER, and "solver_method" as "lbfgs".
+    So a config that sets version 10's three choices (MODEL_V10) draws version 10's random numbers;
+    version 11's defaults draw others."""
     import hashlib
 
     from ecmfate.params import STREAM_KEY_SOLVER
@@ -93,8 +99,9 @@ def test_stream_key_is_the_one_the_streams_were_fixed_with():
     def sha(p):
         return hashlib.sha256(p.stream_key().encode()).hexdigest()
 
-    assert sha(Params()) == STREAM_KEY_SHA256
-    assert sha(Params(**STREAM_KEY_EXAMPLE)) == STREAM_KEY_EXAMPLE_SHA256
+    assert sha(Params(**MODEL_V10)) == STREAM_KEY_SHA256
+    assert sha(Params(**STREAM_KEY_EXAMPLE, **MODEL_V10)) == STREAM_KEY_EXAMPLE_SHA256
+    assert sha(Params()) != STREAM_KEY_SHA256
     key = json.loads(Params(**STREAM_KEY_EXAMPLE).stream_key())
     assert {k: v for k, v in key.items() if k.startswith("solver_")} == {**STREAM_KEY_SOLVER, "solver_method": "lbfgs"}
     assert set(REMOVED_OPTIONS) - {"solver_residual_force_floor", "solver_projection_guard", "solver_newton_settle",
@@ -317,7 +324,10 @@ def test_io_partial_params_take_defaults(tmp_path, small_params):
     path = io.write_run(tmp_path / "a.h5", small_params, [random_tissue(small_params)], {})
     with h5py.File(path, "r+") as f:
         f.attrs["params"] = json.dumps({"domain_area": 144.0, "n_fibers": 177})
-    assert io.read_params(path) == Params(domain_area=144.0, n_fibers=177)
+    # an option added after the streams were fixed, missing from the file, takes the value that
+    # reproduces the model before it (the file predates it), not today's default
+    assert io.read_params(path) == Params(domain_area=144.0, n_fibers=177, **Params.ADDED_OPTIONS)
+    assert Params.from_json(json.dumps({"diamond_links": "P_f"})).diamond_links == "P_f"
 
 
 def _corrupt(path, how):

@@ -48,6 +48,7 @@ def test_band_row_gating_factors_are_node_means(p):
     t = hand_made(p)
     f = fields.compute_fields(t, p)
     r = diagnostics.band_row(t, f, p)
+    f = fields.cell_fields(f, p)  # the fields nu_a(X) reads (smoothed over density_smoothing_length)
     f_l, f_R, f_rho = fields.nu_a_factors(f.rho, f.rho_l, f.rho_R, p)
     x = f.node_coordinates()
     wound = np.abs(x)[:, None].repeat(len(x), 1) <= L / 4  # [i, j] -> x_i
@@ -79,8 +80,9 @@ def test_gaussian_smoothing_matches_reference_and_keeps_mass():
 def test_density_smoothing_only_changes_nu_a(p):
     t = hand_made(p)
     f = fields.compute_fields(t, p)
-    assert fields.cell_fields(f, p) is f  # default off: the paper's PIC fields
-    ps = p.replace(density_smoothing_length=2.0)
+    assert p.density_smoothing_length == 2.0  # the default since model version 11
+    ps, p = p, p.replace(density_smoothing_length=0.0)
+    assert fields.cell_fields(f, p) is f  # off: the paper's PIC fields
     cf = fields.cell_fields(f, ps)
     assert cf.rho.max() < f.rho.max() and cf.rho.sum() == pytest.approx(f.rho.sum())
     X = np.array([[0.0, 0.0], [5.0, 5.0]])
@@ -89,8 +91,12 @@ def test_density_smoothing_only_changes_nu_a(p):
 
 
 def test_new_options_leave_todays_streams_unchanged():
-    d = json.loads(Params().physics_json())
-    assert "homeostasis_start" not in d and "density_smoothing_length" not in d
+    """An option added after the streams were fixed enters the key only away from the value that
+    reproduces the model before it (Params.ADDED_OPTIONS), whatever today's default."""
+    d = json.loads(Params(**Params.ADDED_OPTIONS).physics_json())
+    assert not set(Params.ADDED_OPTIONS) & set(d)
+    d11 = json.loads(Params().physics_json())  # model version 11's defaults: two of them enter
+    assert d11["density_smoothing_length"] == 2.0 and d11["diamond_links"] == "P_f" and "homeostasis_start" not in d11
     # model version 5's minimiser option (model version 6): at its default the physics key is version 2-4's
     assert "solver_link_accept_factor" not in d
     assert json.loads(Params(solver_link_accept_factor=0.7).physics_json())["solver_link_accept_factor"] == 0.7

@@ -261,7 +261,9 @@ def _edge_fields(p):
 
 @pytest.mark.parametrize("P_f", [0.0, 1.0])
 def test_fibre_insemination_P_f_extremes(P_f):
-    p = Params(nu_f=2.0, P_f=P_f)
+    """diamond_links = "always" (model versions 1-10): the four vertices are linked at birth, every
+    other crossing of a new fibre at P_f."""
+    p = Params(nu_f=2.0, P_f=P_f, diamond_links="always")
     t = network(p, 10, 0.4)
     n0, l0 = t.n_fibers, t.n_links
     old_pairs = pair_set(t.pairs)
@@ -321,7 +323,7 @@ def _linked_counts(p, seeds=range(3)):
 def test_fibre_insemination_statistics():
     """Diamonds are born at nu_f(X) (here nu_f*); every crossing of a new fibre with an old fibre,
     and with another diamond's fibre, is linked with probability P_f, at the intersection."""
-    p = Params(nu_f=2.0, P_f=0.3)
+    p = Params(nu_f=2.0, P_f=0.3, diamond_links="always")
     counts, nd_tot, ell_err = _linked_counts(p)
     within_3_sigma(nd_tot, 3 * p.N_omega, 1 - math.exp(-2.0 * p.sample_area * p.dt))
     within_3_sigma(*counts["old"], 0.3)
@@ -371,8 +373,9 @@ def test_diamond_links_is_a_checked_reconstruction_option():
         Params(diamond_links="sometimes")
     assert Params.stage_of("diamond_links") == "reconstruction"
     # at its default it stays out of the random streams' key (today's runs draw the same numbers)
-    assert "diamond_links" not in Params().stream_key()
-    assert "diamond_links" in Params(diamond_links="P_f").stream_key()
+    assert Params().diamond_links == "P_f"  # model version 11
+    assert "diamond_links" not in Params(diamond_links="always").stream_key()  # version 10's streams
+    assert "diamond_links" in Params().stream_key()
 
 
 def test_no_fibres_where_the_tissue_is_flat():

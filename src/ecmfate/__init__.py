@@ -14,7 +14,7 @@ except PackageNotFoundError:  # running from a source tree without installation
 #: Bumped by hand whenever a change alters simulation results; the workflow passes it to
 #: the simulation rules as a ``params:`` value so that such a change reruns them. What each
 #: version changed, why, and which results it moved: docs/changelog.md.
-MODEL_VERSION = "10"
+MODEL_VERSION = "11"
 
 from .params import ParameterError, Params  # noqa: E402
 from .state import Tissue  # noqa: E402

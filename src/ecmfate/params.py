@@ -127,12 +127,12 @@ class Params:
                                           "step that moves it fails (the fourth slow window, model version 5)")
     solver_residual_rtol: float = _d(0.01, "stop when the relative KKT residual |reduced grad W_delta|_M / "
                                      "max(|grad W_delta|_M, 1) is below this (ecmfate.mechanics.stationarity)",
-                                     "issue 12 target: stationarity to 1 % of the gradient norm")
+                                     "the minimiser's target: stationarity to 1 % of the gradient norm")
     solver_lbfgs_memory: int = _d(8, "number of (step, gradient change) pairs kept by the L-BFGS minimiser",
                                   "pure numerics: usual L-BFGS range 5-20")
     overlap_tol: float = _d(1e-3, "allowed relative cell overlap (R_i+R_j-|X_i-X_j|)/(R_i+R_j)",
-                            "issue 2 default tolerance")
-    link_tol: float = _d(1e-3, "allowed link error |Psi_km| / L_f", "issue 2 default tolerance")
+                            "the tolerance chosen with the first mechanics")
+    link_tol: float = _d(1e-3, "allowed link error |Psi_km| / L_f", "the tolerance chosen with the first mechanics")
     neighbour_skin: float = _d(0.3, "Verlet skin added to every cut-off of the neighbour lists",
                                "pure numerics: lists are rebuilt when an agent moved more than skin/2; the sorted "
                                "lists make a trajectory independent of it, and the random streams' key holds it at "
@@ -182,14 +182,16 @@ class Params:
                              "geometry not in the paper: L_f - 2 * overhang (model-notes sec. 8.4)", symbol="s_r")
     diamond_half_angle: float = _d(math.pi / 6, "half-angle between each side and the major axis",
                                    "not in the paper (model-notes sec. 8.4)", symbol="alpha")
-    diamond_links: str = _d("always", "links at a new diamond's four vertex crossings: 'always' (all four "
-                            "linked at birth) or 'P_f' (each linked with probability P_f, like every other "
-                            "crossing of a new fibre)",
+    diamond_links: str = _d("P_f", "links at a new diamond's four vertex crossings: 'P_f' (each linked with "
+                            "probability P_f, like every other crossing of a new fibre) or 'always' (all four "
+                            "linked at birth, model versions 1-10)",
                             "the paper: 'the insemination of a new fiber is modeled by the insemination of a "
                             "group of 4 fiber elements organized in linked diamond configurations' and 'newly "
                             "inseminated fibers can link with their neighbors when they intersect with a fixed "
                             "probability P_f, at the time they are created'; the two sentences allow either "
-                            "reading (docs/model.md sec. 3 and 6.6)")
+                            "reading; 'always' makes the regular wound's cell count independent of P_f, against "
+                            "the paper's results, 'P_f' lets it fall as P_f rises (model version 11; docs/model.md "
+                            "sec. 3 and 6.6)")
     # -------------------------------------------------------------- signals (SPH)
     h_sph: float = _p(0.4, "SPH kernel radius h = L_f/3", symbol="h")
     rho_R_star: float = _d(1.0, "SPH regulariser rho_R*", "not in the paper (model-notes sec. 8.5)",
@@ -218,25 +220,27 @@ class Params:
     t_homeostasis: float = _d(40.0, "duration of the homeostasis phase (t_ref)",
                               "not in the paper: cells are born within ~3 t_ref and reach R_max ~20 t_ref "
                               "later (model-notes sec. 9.1)", symbol="t_hom")
-    cell_population_cap: str = _d("always", "no cell insemination while the tissue holds n_cells_target cells: "
-                                  "'always' (homeostasis and reconstruction), 'homeostasis' (before the injury "
-                                  "only) or 'never' (the paper's nu_a(X) alone)",
-                                  "the paper gives N_a = 190 as an outcome but not the mechanism; nu_a(X) alone "
-                                  "keeps inseminating (648-656 cells after 40 t_ref at paper size); the cap is the "
-                                  "model-notes sec. 9.1 fallback, kept after the injury so that both phases share "
-                                  "one rule (measured variants in docs/model.md sec. 6)")
+    cell_population_cap: str = _d("never", "no cell insemination while the tissue holds n_cells_target cells: "
+                                  "'never' (the paper's nu_a(X) alone), 'homeostasis' (before the injury "
+                                  "only) or 'always' (homeostasis and reconstruction, model versions 1-10)",
+                                  "the paper gives N_a = 190 as an outcome but not the mechanism; with the cap the "
+                                  "intact half takes the wound's births and the wound's cell count is the same at "
+                                  "every P_f; nu_a(X) alone (with density_smoothing_length 2) ends the homeostasis "
+                                  "at 280-360 cells at paper size, 1.5-1.9x Table 1's N_a (model version 11; "
+                                  "docs/model.md sec. 6.6)")
     homeostasis_start: str = _d("inseminate", "how the homeostasis gets its cells: 'inseminate' (none at t = 0, "
                                 "nu_a(X) inseminates them) or 'seeded' (n_cells_target cells of radius R_new at "
                                 "uniform positions at t = 0, growing; nu_a(X) still acts)",
                                 "the paper says only that the tissue is brought to equilibrium before the cut; "
                                 "'inseminate' is the model-notes sec. 9.1 reading; 'seeded' is a calibration "
-                                "variant (issue 14) that gives every cell the same time to grow and organise")
-    density_smoothing_length: float = _d(0.0, "Gaussian smoothing length of the PIC densities rho, rho_l, rho_R "
-                                         "entering nu_a(X) (0: off, the paper's PIC fields)",
-                                         "not in the paper; a calibration variant (issue 14): the 38 x 38 PIC "
-                                         "field is too rough for the mean-field balance at which nu_a(X) alone "
-                                         "would settle near N_a, smoothing over a few box sizes averages the "
-                                         "density over a lobule; off by default (today's model)", symbol="l_s")
+                                "variant that gives every cell the same time to grow and organise")
+    density_smoothing_length: float = _d(2.0, "Gaussian smoothing length of the PIC densities rho, rho_l, rho_R "
+                                         "entering nu_a(X) (0: off, the paper's raw PIC fields, model versions 1-10)",
+                                         "not in the paper: on the raw 38 x 38 PIC field (box 0.95, a cell covers "
+                                         "about one box) nu_a(X) alone never stops inseminating (648-656 cells after "
+                                         "40 t_ref); smoothing over about two boxes averages the densities over a "
+                                         "cell's neighbourhood, and nu_a(X) settles by itself (model version 11; "
+                                         "2, 4 and 8 screened, docs/model.md sec. 6.6)", symbol="l_s")
     t_reconstruction: float = _p(80.0, "duration of the reconstruction phase after the injury (t_ref)")
     record_every: int = _d(5, "write one time-series row every this many steps",
                            "output only: every 0.25 t_ref at dt 0.05 resolves every process of the study "
@@ -407,14 +411,17 @@ class Params:
         keyed on it, so changing only the output cadence or a quantifier setting keeps the
         trajectory)."""
         d = {k: v for k, v in self.to_dict().items() if k not in self.OUTPUT_ONLY and k not in self.QUANTIFIER_ONLY}
-        for k in self.ADDED_OPTIONS:  # at their default they leave today's streams (and trajectories) unchanged
-            if d[k] == _DEFAULTS[k]:
+        for k, neutral in self.ADDED_OPTIONS.items():  # at the value that reproduces the model before them
+            if d[k] == neutral:                           # they leave its streams (and trajectories) unchanged
                 del d[k]
         return json.dumps(d, sort_keys=True)
 
-    #: options added after the random streams were fixed: they enter :meth:`physics_json` only
-    #: when they differ from their default, so that adding them changed no trajectory
-    ADDED_OPTIONS = ("homeostasis_start", "density_smoothing_length", "diamond_links", "solver_link_accept_factor")
+    #: options added after the random streams were fixed, each with the value that reproduces the model
+    #: before it: they enter :meth:`physics_json` only when they differ from it, so that adding them
+    #: changed no trajectory (and a config that sets these values reproduces model version 10's runs).
+    #: A file written before an option existed is read with this value (:meth:`from_json`).
+    ADDED_OPTIONS = {"homeostasis_start": "inseminate", "density_smoothing_length": 0.0, "diamond_links": "always",
+                     "solver_link_accept_factor": 0.9}
 
     def stream_key(self) -> str:
         """The key of the random streams (:func:`ecmfate.rng.stream`): :meth:`physics_json` with the
@@ -446,7 +453,7 @@ class Params:
         known = {f.name: f for f in fields(cls)}
         removed = sorted(set(merged) & set(REMOVED_OPTIONS))
         if removed:
-            raise ParameterError("removed parameter name(s): " + ", ".join(map(repr, removed)) + " (issue 29: relax "
+            raise ParameterError("removed parameter name(s): " + ", ".join(map(repr, removed)) + " (relax "
                                  "has one minimiser, L-BFGS, and these are constants of ecmfate.mechanics now; "
                                  "docs/model.md sec. 2.1)")
         unknown = sorted(set(merged) - set(known))
@@ -488,13 +495,15 @@ class Params:
             raise ParameterError(f"parameters are not valid JSON: {exc}") from None
         if not isinstance(values, dict):
             raise ParameterError("parameters JSON must be an object")
+        for name, neutral in cls.ADDED_OPTIONS.items():  # written before the option existed
+            values.setdefault(name, neutral)
         changed = []
         for name in sorted(set(values) & set(REMOVED_OPTIONS)):
             value = values.pop(name)
             if value != REMOVED_OPTIONS[name]:
                 changed.append(f"{name} = {value!r} (today: {REMOVED_OPTIONS[name]!r})")
         if changed:
-            warnings.warn("parameters: the run set minimiser options removed in issue 29, which this ecmfate "
+            warnings.warn("parameters: the run set removed minimiser options, which this ecmfate "
                           "ignores: " + ", ".join(changed), RemovedOptionWarning, stacklevel=2)
         return cls.from_dict(values)
 
