@@ -14,7 +14,10 @@ The regular tissue's homeostasis (paper size, 40 t_ref, today's defaults otherwi
 with the 190 cells present from t = 0 (``homeostasis_start = seeded``, radius R_new, growing): with
 fewer than ~800 fibres nu_a(X) cannot inseminate cells at all (its density factor needs
 rho >= rho_s / 2 = 0.25, and 200 fibres make rho = 0.03), so one way of arriving is used on the whole
-map; ``--set homeostasis_start=inseminate`` runs the paper's births instead.
+map, and the population is held there (``cell_population_cap = always``: the default since model
+version 11, nu_a(X) alone, would add births above ~800 fibres only), so that every map cell has
+Table 1's 190 cells and differs from the others only in its mechanics;
+``--set homeostasis_start=inseminate --set cell_population_cap=never`` runs the paper's births instead.
 
 At the end of each homeostasis it measures, over the whole domain, E and N_C (lobules: E <~ 0.7 and
 N_C >= 5, docs/model.md sec. 6.7), the mean number of cell neighbours per cell, the largest cell
@@ -52,7 +55,8 @@ def overrides(n_fibres: int, ratio: float, extra: dict) -> dict:
 
     p = Params()
     r = math.sqrt(ratio)
-    return {**REGULAR, "homeostasis_start": "seeded", **extra, "n_fibers": int(n_fibres),
+    return {**REGULAR, "homeostasis_start": "seeded", "cell_population_cap": "always", **extra,
+            "n_fibers": int(n_fibres),
             "W0": p.W0 * r, "W1": p.W1 * r, "W_ff": p.W_ff / r}
 
 

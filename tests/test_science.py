@@ -1,17 +1,18 @@
 """End-to-end science checks of the time-step loop (protocols._run_phase), small and fast.
 
 Each test is about one process of the loop and fails when that process is dropped from it
-(docs/reliability.md lists the mutations): cells appear and the homeostasis settles at the
-cell number of the model's regulation (the population cap n_cells_target); cells grow by the
+(docs/reliability.md lists the mutations): cells appear, and the homeostasis settles at the
+cell number of the population rule in force (nu_a(X) alone by default, the cap n_cells_target
+where it is on); cells grow by the
 growth law, and return and grow after the cut; links break at nu_d and form at nu_l; after the
 cut, fibre diamonds and signals appear at the wound edges; signals die at nu_D and move along
 the fibres; W~_k follows the local alignment. The checks compare with closed forms (growth
 law, link transition probabilities, exponential death) or with geometry, never with the
 kernels that the loop calls.
 
-The paper-size homeostasis (190 cells +- 15 %, about 5 s) is marked ``paper`` and ``slow``: the
-default ``pytest`` (``make test``) deselects it (tests/conftest.py); run it with
-``pytest -m paper tests/test_science.py``.
+The paper-size homeostasis (its births follow nu_a(X) and die down by themselves, about 30 s) is
+marked ``paper`` and ``slow``: the default ``pytest`` (``make test``) deselects it
+(tests/conftest.py); run it with ``pytest -m paper tests/test_science.py``.
 """
 
 import math
@@ -38,7 +39,8 @@ def _binomial_ok(k, n, p, z=5.0):
 # ====================================================================== homeostasis
 @pytest.fixture(scope="module")
 def hom():
-    params = Params(**SMALL, t_homeostasis=6.0, snapshot_every=0.5, snapshot_times=())
+    # the cap on (model versions 1-10's rule): the homeostasis then ends at a known number
+    params = Params(**SMALL, cell_population_cap="always", t_homeostasis=6.0, snapshot_every=0.5, snapshot_times=())
     return params, protocols.homeostasis(params, seed=1)
 
 
@@ -340,12 +342,49 @@ def test_every_step_ends_at_the_constrained_minimum_it_records():
 # ====================================================================== paper size
 @pytest.mark.slow
 @pytest.mark.paper
-def test_paper_size_homeostasis_has_190_cells():
-    """The paper's tissue (|Omega| = 1300, 1600 fibres, 40 t_ref): N_a = 190 cells +- 15 %
-    (paper Table 1) at the end of the homeostasis, reached well before it."""
-    params = Params(snapshot_every=10.0, snapshot_times=())
+def _expected_birth_rate(tissue: Tissue, params: Params, n_points: int = 40000) -> float:
+    """Births per t_ref that the paper's rule predicts for a state: the intensity nu_a(X) of the
+    cell insemination (on the fields nu_a reads, smoothed over density_smoothing_length) integrated
+    over the domain by Monte Carlo, where a new cell would not sit inside an existing one
+    (reject_inside_cells)."""
+    from ecmfate import fields
+
+    L = tissue.box_length
+    P = np.random.default_rng(0).uniform(-L / 2, L / 2, (n_points, 2))
+    f = fields.compute_fields(tissue, params)
+    nu = fields.nu_a(f, P, params)
+    if tissue.n_cells:
+        X = wrap_positions(tissue.X, L)
+        d = P[:, None, :] - X[None, :, :]
+        d -= L * np.round(d / L)
+        inside = (np.hypot(d[..., 0], d[..., 1]) < tissue.R[None, :] + params.R_new).any(axis=1)
+        nu = np.where(inside, 0.0, nu)
+    return float(nu.mean() * L * L)
+
+
+@pytest.mark.slow
+@pytest.mark.paper
+def test_paper_size_homeostasis_cell_count_is_set_by_nu_a():
+    """The paper's tissue (|Omega| = 1300, 1600 fibres, 40 t_ref) under the default population rule
+    (nu_a(X) alone, model version 11): N_a is what nu_a(X) makes it. The births of t = 10 ... 40 are
+    the number the rule predicts from the states that bound each 5 t_ref window (the trapezoid of
+    _expected_birth_rate, within 4 Poisson s.d. and 25 %); they die down by themselves (the last
+    10 t_ref bring under a tenth of the first 10's), and the count ends above Table 1's 190 (the
+    mean-field midpoint of nu_a's link factor, docs/model.md sec. 6.1; psi's soft tail keeps births
+    going past it) and far below the ~650 of the unsmoothed rule. A cap (N stuck at 190 while the
+    rule predicts births) or another intensity fails it."""
+    params = Params(snapshot_every=5.0, snapshot_times=())
+    assert params.cell_population_cap == "never"
     run = protocols.homeostasis(params, seed=1)
-    n = run.timeseries["n_cells"]
-    assert abs(n[-1] - 190) <= 0.15 * 190, n[-1]
-    assert run.snapshots[-1].t == pytest.approx(40.0)
-    assert np.all(n[np.asarray(run.timeseries["t"]) >= 20.0] == n[-1])
+    t, n = np.asarray(run.timeseries["t"]), np.asarray(run.timeseries["n_cells"])
+    assert np.all(np.diff(n) >= 0)  # no cell dies in the homeostasis
+    snaps = {round(s.t, 6): s for s in run.snapshots}
+    rates = {tt: _expected_birth_rate(snaps[tt], params) for tt in np.arange(10.0, 40.1, 5.0)}
+    predicted = sum(2.5 * (rates[a] + rates[a + 5.0]) for a in np.arange(10.0, 35.1, 5.0))
+    observed = snaps[40.0].n_cells - snaps[10.0].n_cells
+    assert predicted > 5.0, rates  # births are still expected: the test can tell a cap from the rule
+    assert abs(observed - predicted) <= 4.0 * math.sqrt(predicted) + 0.25 * predicted, (observed, predicted, rates)
+    early = n[t <= 10.0 + 1e-9].max() - n[0]
+    late = n[-1] - n[t <= 30.0 + 1e-9].max()
+    assert late < 0.1 * early, (early, late)
+    assert 190 < n[-1] < 450, n[-1]
