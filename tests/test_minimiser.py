@@ -300,8 +300,10 @@ def test_lbfgs_reaches_its_residual_in_fewer_iterations_than_a_plain_projected_g
     needs more than three times its iterations (stopped there; measured 37 against 456)."""
     from ecmfate import protocols
 
+    # model version 10's population rule and draws (the state the iteration counts were measured on)
     p = Params(domain_area=144.0, n_fibers=177, N_omega=144, n_cells_target=21, t_homeostasis=6.0,
-               snapshot_every=0.0, snapshot_times=())
+               snapshot_every=0.0, snapshot_times=(), diamond_links="always", cell_population_cap="always",
+               density_smoothing_length=0.0)
     start = protocols.homeostasis(p, 1).snapshots[-1]
     assert start.n_cells == 21 and start.n_links > 20
     start.R = np.cbrt(start.R**3 + 7e-4)

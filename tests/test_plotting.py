@@ -642,7 +642,7 @@ def test_report_captions_render():
         text = env.from_string((ROOT / "workflow" / "report" / fname).read_text()).render(snakemake=sm)
         docutils_core.publish_parts(text, writer="html", settings_overrides={"halt_level": 2, "report_level": 2})
         texts.setdefault(fname, []).append(text)
-    assert "Figure 2" in texts["workflow.rst"][0] and "not reproduced" in texts["workflow.rst"][0]
+    assert "Figure 2" in texts["workflow.rst"][0] and "Not rebuilt" in texts["workflow.rst"][0]
     assert "(II) ν_f* = 2, P_f = 0.5" in texts["fig_snapshots.rst"][0]
     assert "(C) the tissue **dynamic**" in texts["fig_upsilon.rst"][0]
     assert [("fiberrep" in t, "schemePIC" in t, "psi" in t) for t in texts["fig_appendix.rst"]] == \

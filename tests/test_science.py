@@ -91,7 +91,7 @@ def test_links_break_at_nu_d_and_form_at_nu_l():
     breaks with p_d = 1 - exp(-nu_d dt) and every crossing pair unlinked at the start links with
     p_l = 1 - exp(-nu_l dt), nu_l = chi_l/(1 - chi_l) nu_d (paper sec. 2 (iii)); no other pair links."""
     broken = kept_n = formed = free_n = 0
-    for seed in (2, 3):
+    for seed in (2, 3, 4):  # three networks: at least 100 unlinked crossing pairs for the p_l test
         params = Params(**WIDE, nu_a=0.0, chi_l=0.8, nu_d=4.0, t_homeostasis=0.05, snapshot_every=0.05,
                         snapshot_times=())
         run = protocols.homeostasis(params, seed=seed)
@@ -184,8 +184,13 @@ def test_the_cell_population_rules(cap):
     """cell_population_cap: 'always' holds n_cells_target in both phases; 'homeostasis' holds it
     before the cut only, after which nu_a(X) alone refills the tissue beyond it; 'never' is nu_a(X)
     alone in both phases (measured at this size: 48 cells before the cut, n_cells_target 21)."""
+    # model version 10's fields and diamonds (the numbers above were measured with them): on this
+    # 12 x 12 domain the default smoothing over 2 units averages the densities over a sixth of the
+    # domain, and nu_a(X) then stops below n_cells_target (15 cells), which would leave the caps
+    # nothing to hold
     params = Params(**SMALL, t_homeostasis=6.0, t_reconstruction=6.0, snapshot_every=0.0, snapshot_times=(),
-                    nu_f=0.25, P_f=0.2, cell_population_cap=cap)
+                    nu_f=0.25, P_f=0.2, cell_population_cap=cap, density_smoothing_length=0.0,
+                    diamond_links="always")
     hom = protocols.homeostasis(params, seed=1)
     pre, injured = protocols.injure(hom.snapshots[-1], params)
     rec = protocols.reconstruct(pre, injured, params, seed=1)
@@ -207,8 +212,10 @@ def test_injury_signals_hold_births_down():
     cell is born. Signals fill one half of a fibre network (frozen: no transport, no death, no new
     ones); after 3 t_ref of reconstruction no cell lies deeper than 1.5 PIC boxes inside that half,
     while the other half has cells, and without the signals both halves do (measured 0 / 8, 9 / 9)."""
+    # raw PIC fields: smoothed over 2 units, the signals' rho_R would reach across this 12 x 12 domain's
+    # halves (measured: no cell in either half with the signals)
     params = Params(**SMALL, cell_population_cap="never", nu_f=0.0, nu_R=0.0, nu_D=0.0, d0_sph=0.0,
-                    t_reconstruction=3.0, snapshot_every=0.0, snapshot_times=())
+                    t_reconstruction=3.0, snapshot_every=0.0, snapshot_times=(), density_smoothing_length=0.0)
     net = protocols.initial_network(params, seed=5)
     L = params.box_length
     margin = 1.5 * params.pic_spacing
