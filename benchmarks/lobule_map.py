@@ -2,6 +2,7 @@
 
     python benchmarks/lobule_map.py [--fibres 200 400 800 1600] [--ratio 0.3 1 3 10 30]
                                     [--seeds 1 2 3] [--set NAME=VALUE ...] [--jobs 2] [--out DIR]
+    python benchmarks/lobule_map.py --random-reference     # the same cells placed at random
 
 The regular tissue's homeostasis (paper size, 40 t_ref, today's defaults otherwise) on a grid of
 
@@ -88,6 +89,35 @@ def _run(job):
             "seconds": seconds, "overrides": json.dumps(over, sort_keys=True), "state": str(path)}
 
 
+def random_reference(state: Path, draws: int = 5) -> str:
+    """E, N_C and neighbours per cell of the same cells placed uniformly at random without overlap
+    (random sequential adsorption, no fibres): the structure of no structure (docs/model.md sec. 6.7)."""
+    from ecmfate import io, quantifiers
+
+    tissue, params = io.read_snapshot(state)
+    L = tissue.box_length
+    rows = []
+    for seed in range(draws):
+        rng = np.random.default_rng(seed)
+        X = np.zeros((tissue.n_cells, 2))
+        k = 0
+        while k < tissue.n_cells:
+            x = rng.uniform(-L / 2, L / 2, 2)
+            d = X[:k] - x
+            d -= L * np.round(d / L)
+            if np.all(np.hypot(d[:, 0], d[:, 1]) >= tissue.R[:k] + tissue.R[k]):
+                X[k] = x
+                k += 1
+        tissue.X = X
+        q = quantifiers.quantify(tissue, params, region="domain")
+        nb = quantifiers.cell_neighbour_pairs(tissue.X, tissue.R, L, params.eps_a_factor)
+        rows.append((q["E"], q["N_C"], 2 * len(nb) / tissue.n_cells))
+    r = np.array(rows)
+    return (f"random placement of the {tissue.n_cells} cells of {state} ({draws} draws): E {r[:, 0].mean():.2f}, "
+            f"N_C {r[:, 1].mean():.1f} +- {r[:, 1].std():.1f}, neighbours per cell {r[:, 2].mean():.2f} +- "
+            f"{r[:, 2].std():.2f}")
+
+
 def _pm(s: pd.Series, fmt: str) -> str:
     return (fmt.format(s.mean()) + " ± " + fmt.format(s.std(ddof=1))) if len(s) > 1 else fmt.format(s.mean())
 
@@ -139,7 +169,13 @@ def main(argv=None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="applied to every run")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "out" / "lobule_map")
+    ap.add_argument("--random-reference", action="store_true",
+                    help="instead of the map: the cells of the map's first state (N_f 200, f 1, seed 1; run the "
+                         "map first) placed at random, for comparison")
     a = ap.parse_args(argv)
+    if a.random_reference:
+        print(random_reference(a.out / "states" / "nf200_ratio1_seed1.h5"))
+        return 0
     extra = {}
     for s in a.set:
         k, _, v = s.partition("=")
