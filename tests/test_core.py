@@ -36,6 +36,24 @@ def test_table1_defaults():
     assert math.isclose(p.K_g * p.t_g / p.dt, p.R_max**3)
 
 
+def test_counts_follow_the_domain_at_the_papers_densities():
+    """n_fibers, n_cells_target and N_omega at 0 (the default) are Table 1's densities at any
+    domain_area: the paper's 1600 / 190 / 1444 at 1300, and PIC boxes of the paper's size on a small
+    domain (150 units: 13 x 13 boxes of side 0.942, not 38 x 38 of 0.32); a value given is kept, and
+    Params.replace derives the counts again for a new area."""
+    small = Params(domain_area=150.0)
+    assert (small.n_fibers, small.n_cells_target, small.N_omega) == (185, 22, 169)
+    assert abs(small.box_length / small.pic_n - Params().box_length / Params().pic_n) < 0.01
+    assert small.derived_counts == {"n_fibers", "n_cells_target", "N_omega"}
+    forced = Params(domain_area=150.0, N_omega=1444)
+    assert forced.N_omega == 1444 and forced.n_fibers == 185 and forced.derived_counts == {"n_fibers",
+                                                                                           "n_cells_target"}
+    big = small.replace(domain_area=1300.0)
+    assert (big.n_fibers, big.n_cells_target, big.N_omega) == (1600, 190, 1444)
+    assert forced.replace(domain_area=1300.0).N_omega == 1444  # given, so kept
+    assert Params.from_json(small.to_json()) == small
+
+
 def test_unknown_values_are_marked():
     rows = {r["name"]: r for r in parameter_table()}
     for name in ("c1", "rho_g", "rho0", "rho_R_star", "d0_sph", "dt", "t_homeostasis", "W_cell_law"):

@@ -96,8 +96,9 @@ def test_record_run_writes_the_record_and_rewrites_only_the_readme_section(tmp_p
     assert section == reproduction.readme_section(reproduction.read_record(rec))
     c = pd.read_csv(rec / "claims.csv")["verdict"].value_counts()
     assert f"{c['holds']} of the paper's 25 tested claims hold, {c['fails']} fail" in section  # both > 1 here
-    assert "not the paper's study" in section and "(two seeds)" in section and "`0123456`" in section
-    assert "Partly" not in section and "Yes" not in section
+    assert meta["paper_seeds"] == 3  # the paper's grid on two of its three seeds
+    assert section.splitlines()[1].startswith("**Partly, on 2 of the paper study's 3 seeds: ")
+    assert "not the paper's study" not in section and "(two seeds)" in section and "`0123456`" in section
     assert "108 reconstructions (3 tissues × 3 ν_f* × 6 P_f × 1 ν_D* × 2 seeds)" in section
     assert f"(means over the seeds; {outcomes.rule_text()}): regular: " in section
 
@@ -110,6 +111,16 @@ def test_the_papers_study_is_named_as_such(tmp_path):
     section = reproduction.current_section((root / "README.md").read_text())
     assert "The last recorded run is the paper's study" in section and "not the paper's study" not in section
     assert section.splitlines()[1].startswith("**Partly: ")
+
+
+def test_a_run_of_another_model_is_not_the_papers_study(tmp_path):
+    root = fake_run(tmp_path)
+    (root / "config" / "small.yaml").write_text(yaml.safe_dump({"seeds": [1, 2], "model": {"n_fibers": 800}}))
+    assert record_cli(root, "--config", str(root / "config/config.yaml"), str(root / "config/small.yaml")) == 0
+    meta = json.loads((root / "docs/last-run/run.json").read_text())
+    assert meta["paper_study"] is False and meta["paper_seeds"] is None
+    section = reproduction.current_section((root / "README.md").read_text())
+    assert "not the paper's study" in section and "Partly" not in section and "Yes" not in section
 
 
 def test_record_refuses_a_run_of_another_grid_and_writes_nothing(tmp_path, capsys):

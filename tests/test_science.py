@@ -395,3 +395,26 @@ def test_paper_size_homeostasis_cell_count_is_set_by_nu_a():
     late = n[-1] - n[t <= 30.0 + 1e-9].max()
     assert late < 0.1 * early, (early, late)
     assert 190 < n[-1] < 450, n[-1]
+
+
+# ====================================================================== a small tissue
+def test_a_small_dynamic_tissue_keeps_the_papers_resolution_and_density():
+    """The moderate-density, fast-unlinking chain on 150 units (homeostasis 8 t_ref, injury,
+    reconstruction 4 t_ref at nu_f* 2, P_f 0.5): with the PIC grid derived from Table 1's box size
+    (13 x 13 boxes here; a fixed 1444 made boxes 10x finer than the paper's, densities spikes, and the
+    fibres ran away to 7x the paper's density in 8 t_ref), the fibre density stays near Table 1's,
+    nu_f's density stop engages, and every step ends at rho <= solver_residual_rtol."""
+    p = Params(chi_l=0.35, nu_d=0.1, domain_area=150.0, t_homeostasis=8.0, t_reconstruction=4.0,
+               nu_f=2.0, P_f=0.5, nu_D=0.5)
+    assert (p.N_omega, p.n_fibers) == (169, 185)
+    hom = protocols.homeostasis(p, 3)
+    pre, inj = protocols.injure(hom.snapshots[-1], p)
+    rec = protocols.reconstruct(pre, inj, p, 3)
+    for run, first in ((hom, 0), (rec, 1)):  # the reconstruction's row 0 is the injured state (not relaxed)
+        rho = np.asarray(run.timeseries["relax_residual"])[first:]
+        assert np.all(rho <= p.solver_residual_rtol), rho.max()
+    end = rec.snapshots[-1]
+    assert end.t == pytest.approx(12.0)
+    # the paper's density is 185 fibres here; the runaway reached 1275, with 2700 links
+    assert inj.n_fibers < end.n_fibers <= 2 * p.n_fibers, (inj.n_fibers, end.n_fibers)
+    assert end.n_links <= 2 * end.n_fibers

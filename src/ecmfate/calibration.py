@@ -1,4 +1,4 @@
-"""Tables of the calibration study (issue 14; config/calibration.yaml, workflow/rules/calibration.smk).
+"""Tables of the calibration study (config/calibration.yaml, workflow/rules/calibration.smk).
 
 :func:`runs_table` gathers the quantifier CSVs of the study into one row per run and region (the
 columns of :func:`ecmfate.tables.upsilon_table` plus ``variant`` and ``case``); :func:`summary_table`

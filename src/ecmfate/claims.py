@@ -1,5 +1,5 @@
 # ruff: noqa: E501  (the quotes of the paper are long lines)
-"""The claims report (issue 14): every qualitative claim of the paper's Results and Discussion that
+"""The claims report: every qualitative claim of the paper's Results and Discussion that
 the grid can test, with the sentence it comes from, the test, the measured numbers and a verdict.
 
 Input: the upsilon table (``results/tables/upsilon.csv``, :func:`ecmfate.tables.upsilon_table`),

@@ -314,7 +314,10 @@ def _cmd_record_run(args):
                                      wall_seconds=args.wall_seconds, note=args.note, readme_only=args.readme_only)
     c = reproduction.claim_counts(record.claims)
     what = "rewrote" if args.readme_only else f"recorded the run in {args.record} and rewrote"
-    study = "the paper's study" if record.meta["paper_study"] else "not the paper's study"
+    meta = record.meta
+    study = ("the paper's study" if meta["paper_study"] else
+             f"the paper's grid on {len(meta['grid']['seeds'])} of its {meta['paper_seeds']} seeds"
+             if meta.get("paper_seeds") else "not the paper's study")
     print(f"ecmfate record-run: {what} the section of {args.readme}: {c['holds']} hold, {c['fails']} fail, "
           f"{c['untestable']} untestable ({study})")
 

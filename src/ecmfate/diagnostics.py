@@ -1,4 +1,4 @@
-"""Run diagnostics (issue 14): what happens in the wound band and in the intact band, step by step.
+"""Run diagnostics: what happens in the wound band and in the intact band, step by step.
 
 For every recorded time step the protocols (:mod:`ecmfate.protocols`) add to the run's time
 series, for each band ``b`` in :data:`BANDS`:

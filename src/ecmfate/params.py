@@ -90,7 +90,7 @@ class Params:
                          "the literal sums double count (model-notes sec. 3.1)")
     # ---------------------------------------------------------------- solver
     # the options of the minimiser ecmfate.mechanics.relax (L-BFGS, docs/model.md sec. 2.1); its other
-    # numerical constants are module constants of ecmfate.mechanics (issue 29), and REMOVED_OPTIONS below
+    # numerical constants are module constants of ecmfate.mechanics (model version 11), and REMOVED_OPTIONS below
     # lists the former options
     solver_step: float = _d(1e-3, "first step tau of the minimiser (length^2 per energy unit): the L-BFGS "
                             "initial matrix tau M before the memory holds a pair, and the scaled-gradient step "
@@ -427,13 +427,13 @@ class Params:
         """The key of the random streams (:func:`ecmfate.rng.stream`): :meth:`physics_json` with the
         minimiser's options (every ``solver_*``) left out and, in their place, :data:`STREAM_KEY_SOLVER`,
         the options and values the key held when the streams were fixed (model versions 3-6), and
-        ``"solver_method": "lbfgs"`` (the option that chose the minimiser until issue 29). They decide
+        ``"solver_method": "lbfgs"`` (the option that chose the minimiser until model version 11). They decide
         how closely each step reaches its constrained minimum, not the model: a run with a tighter
         tolerance draws the same random numbers as the default run, so that a difference between the
         two is the minimiser's and not another sample's (model version 7; before it, a tolerance changed
         every draw). The Verlet skin of the neighbour lists is held too (at 0.3, model version 8): the
         sorted lists make a trajectory independent of it (tests/test_diagnostics.py). Default runs keep
-        their streams (the key is the same string as before issue 29; tests/test_core.py pins it)."""
+        their streams (the key is the same string as before model version 11; tests/test_core.py pins it)."""
         d = {k: v for k, v in json.loads(self.physics_json()).items() if not k.startswith("solver_")}
         d["neighbour_skin"] = STREAM_KEY_SKIN
         d.update(STREAM_KEY_SOLVER)
@@ -485,7 +485,7 @@ class Params:
 
     @classmethod
     def from_json(cls, text: str) -> "Params":
-        """Parameters as written to a file (:meth:`to_json`). A file written before issue 29 also holds
+        """Parameters as written to a file (:meth:`to_json`). A file written before model version 11 also holds
         the removed minimiser options (:data:`REMOVED_OPTIONS`): they are dropped, silently where they
         hold the value every default run had, with a :class:`RemovedOptionWarning` naming them where
         the run set another (a run the minimiser of today would not reproduce)."""
@@ -515,7 +515,7 @@ class RemovedOptionWarning(UserWarning):
     """A file's parameters set a removed option (:data:`REMOVED_OPTIONS`) to another value than today's."""
 
 
-#: the minimiser options removed in issue 29 (one minimiser, few options), each with the value every
+#: the minimiser options removed in model version 11 (one minimiser, few options), each with the value every
 #: default run had (today's behaviour): ``solver_method`` chose between L-BFGS and the projected
 #: gradient of model version 2, whose own options (``solver_energy_rtol``, ``solver_energy_atol``,
 #: ``solver_step_max_factor``) went with it; the others are module constants of ecmfate.mechanics now

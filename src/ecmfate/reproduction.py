@@ -68,6 +68,14 @@ def _study(cfg: dict) -> dict:
     return out
 
 
+def _paper_seeds(study: dict, paper: dict) -> int | None:
+    """How many seeds the paper's study has when ``study`` is its grid run on fewer of them (a
+    subset of its seeds, everything else the same), else None."""
+    same_rest = all(study[k] == paper[k] for k in STUDY_KEYS if k != "seeds")
+    ours, theirs = set(study["seeds"] or []), set(paper["seeds"] or [])
+    return len(theirs) if same_rest and ours and ours < theirs else None
+
+
 def _provenance(path: Path) -> dict:
     import h5py
 
@@ -134,6 +142,7 @@ def make_record(results: str | Path, config_files: Sequence[str | Path], paper_c
     meta = {
         "config_files": [str(f) for f in files],
         "paper_study": study == paper,
+        "paper_seeds": _paper_seeds(study, paper),
         "note": note,
         "region": study["region"],
         "outcome_rule": rule_text(),
@@ -238,6 +247,12 @@ def _headline(claims: pd.DataFrame, meta: dict) -> str:
         return (f"**{_verdict_word(claims)}: {_claims_phrase(claims)}.** The last recorded run is the paper's "
                 f"study ({files}: {facts}{region}).")
     note = f" ({meta['note']})" if meta.get("note") else ""
+    if meta.get("paper_seeds"):
+        n, of = len(meta["grid"]["seeds"]), meta["paper_seeds"]
+        return (f"**{_verdict_word(claims)}, on {n} of the paper study's {of} seeds: {_claims_phrase(claims)}.** "
+                f"The last recorded run is the paper's grid with {n} seed{'s' if n != 1 else ''} of {of} "
+                f"({files}{note}: {facts}{region}); the full study averages over all {of}, which may move "
+                "the verdicts that sit near a threshold.")
     return ("**This record cannot tell: the last recorded run is not the paper's study.** "
             f"It ran {files}{note}: {facts}{region}. In it, {_claims_phrase(claims)}; these verdicts do not "
             "test the paper, and `make record-run` after the full study replaces them.")

@@ -1,4 +1,4 @@
-# The calibration study (issue 14): named model variants (Params overrides) over the paper's anchor
+# The calibration study: named model variants (Params overrides) over the paper's anchor
 # cases, `snakemake calibration`. The study is read from config["calibration"] (pass
 # --configfile config/calibration.yaml ...) or, without that key, from config/calibration.yaml.
 # Outputs live under results/calibration/ only; every path names its variant, so adding a variant
@@ -82,7 +82,7 @@ rule cal_reconstruct:
     conda:
         "../../environment.yml"
     shell:
-        ecmfate_cli() + " reconstruct {input} --nu-f {params.nu_f} --P-f {params.P_f} --nu-D {params.nu_D} "
+        ecmfate_cli() + " reconstruct {input} --nu-f {params.nu_f} --p-f {params.P_f} --nu-death {params.nu_D} "
         "--seed {wildcards.seed} {params.sets} -o {output.h5} --quantify {output.csv} > {log} 2>&1"
 
 

@@ -3,7 +3,7 @@
 # Included after common.smk, whose names (TISSUES, FIGURES, fmt, Params, ...) they use.
 
 
-# ------------------------------------------------------- run diagnostics (issue 14)
+# ------------------------------------------------------- run diagnostics
 def _diagnostic_points():
     """{name: grid point} of the runs of Figs. 3-4: `<snapfig>_<row>` (rows I, II, ...)."""
     out = {}
@@ -21,7 +21,7 @@ def diagnostic_targets():
     return [f"results/figures/diagnostics/{n}.{ext}" for n in sorted(DIAGNOSTIC_FIGS) for ext in ("pdf", "png")]
 
 
-# ------------------------------------------------------- the calibration study (issue 14)
+# ------------------------------------------------------- the calibration study
 import yaml
 
 from ecmfate.config import ConfigError, _check_model, check_schema

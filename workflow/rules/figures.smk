@@ -153,7 +153,7 @@ rule video:
         "../scripts/video.py"
 
 
-# ------------------------------------------------------- run diagnostics (issue 14)
+# ------------------------------------------------------- run diagnostics
 # (DIAGNOSTIC_FIGS and diagnostic_targets are in common_study.smk)
 wildcard_constraints:
     diagfig=_alt(sorted(DIAGNOSTIC_FIGS)),

@@ -1,6 +1,6 @@
 $schema: "https://json-schema.org/draft/2020-12/schema"
 description: >-
-  The calibration study of issue 14 (config/calibration.yaml, key `calibration`): named model
+  The calibration study (config/calibration.yaml, key `calibration`): named model
   variants (Params overrides) run over named anchor cases with the listed seeds.
 type: object
 additionalProperties: false

@@ -12,7 +12,7 @@ smk = snakemake  # noqa: F821 (injected by Snakemake)
 def main():
     summary = pd.read_csv(smk.input.summary, keep_default_na=True)
     summary["overrides"] = summary["overrides"].fillna("")
-    fig = calibration_figure(summary, title=f"Calibration study (issue 14), region {smk.params.region}")
+    fig = calibration_figure(summary, title=f"Calibration study, region {smk.params.region}")
     save_pdf_png(fig, smk.output.pdf, smk.output.png)
 
 

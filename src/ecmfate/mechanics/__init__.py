@@ -43,7 +43,7 @@ strength law), :mod:`.links` (link errors, clusters, the link projections), :mod
 tangent projection: J M J^T per cluster), :mod:`.constraints` (the cell projection and the projection
 of a trial), :mod:`.stationarity` (the KKT residual, the stopping test), :mod:`.steps` (the kernels of
 one iteration), :mod:`.minimiser` (:func:`relax`). The numerical constants (module constants, the
-options of Params until issue 29) are documented where they are used and in docs/model.md sec. 2.1.
+options of Params until model version 11) are documented where they are used and in docs/model.md sec. 2.1.
 """
 
 from __future__ import annotations

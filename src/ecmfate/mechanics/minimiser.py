@@ -385,7 +385,7 @@ def _loop_lbfgs(c: _Ctx) -> None:
     start of the next relax (same agents and link set).
 
     Four things make it converge on the linked networks of a reconstruction (docs/performance.md,
-    issue 12 and model versions 4-10):
+    model versions 4-10):
 
     * **exact link multipliers**: the tangent projections (of the gradient, in the residual, and of
       the direction) solve (J M J^T) mu = J M g by a dense factorisation for every link cluster of at

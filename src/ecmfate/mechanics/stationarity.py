@@ -46,7 +46,7 @@ from .tangent import CG_MAX_ITER, CG_RTOL, DIRECT_MAX_LINKS, _tangent_links, _ta
 
 #: the KKT residual is taken relative to max(|grad W_delta|_M, this force): below it the stop is absolute,
 #: |reduced grad|_M <= solver_residual_rtol * RESIDUAL_FORCE_FLOOR (model version 5; a Params option
-#: until issue 29). A tissue that relaxes to an almost force-free state (degraded networks of the
+#: until model version 11). A tissue that relaxes to an almost force-free state (degraded networks of the
 #: dynamic tissue, W ~ 10-40 with |grad W_delta|_M -> 1e-6) has a relative residual near 1 at round-off
 #: (tests/data/force_free_relax_input.npz); paper-size relaxed states carry |grad W_delta|_M of 200-400
 RESIDUAL_FORCE_FLOOR = 1.0

@@ -1,4 +1,4 @@
-"""The calibration study at a glance (issue 14): results/calibration/summary.{pdf,png}.
+"""The calibration study at a glance: results/calibration/summary.{pdf,png}.
 
 Left: a variant x case map of the mean Upsilon, each cell annotated with Upsilon and the outcome
 (:func:`ecmfate.outcomes.classify_outcome`, the phase figure's rule). Right: the homeostasis of each

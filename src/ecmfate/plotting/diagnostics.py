@@ -1,4 +1,4 @@
-"""The diagnostic figure of one run (issue 14): why a run ends where it does.
+"""The diagnostic figure of one run: why a run ends where it does.
 
 Rows 1-2: time series of the wound band (solid) and the intact band (dashed) from the run's
 HDF5 time series (:mod:`ecmfate.diagnostics`): cells, fibres, links, signals, link fraction,
