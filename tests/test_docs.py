@@ -1,10 +1,13 @@
 """The user-facing documents: the README's first screen, its run times against their source, links
 that a clone can follow, no internal issue numbers, and the licence and citation files."""
 
+import json
 import re
 from pathlib import Path
 
 import yaml
+
+from ecmfate import MODEL_VERSION
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
@@ -40,6 +43,20 @@ def test_every_run_time_of_the_readme_is_in_its_one_place_and_from_docs_performa
     # everywhere else the README gives no run time (it links to the list instead)
     elsewhere = re.findall(r"\b\d+(?:\.\d+)?\s?(?:s|min|minutes|hours?)\b", rest)
     assert not elsewhere, elsewhere
+
+
+def test_the_current_models_claims_sentence_is_the_one_of_docs_model():
+    """The README's hand-written sentence above the generated section (the current model's claims on
+    a run that is not recorded in full) gives the counts that docs/model.md states for that run."""
+    text = README.read_text(encoding="utf-8")
+    head = text[text.index("## Does it reproduce the paper?"):text.index("<!-- reproduce:start")]
+    counts = re.search(r"\d+ of the paper's \d+ tested claims hold, \d+ fail, \d+ cannot be tested", head)
+    recorded = json.loads((ROOT / "docs" / "last-run" / "run.json").read_text(encoding="utf-8"))["model_version"]
+    if counts is None:  # no such sentence: then the record below must be the current model's
+        assert recorded == MODEL_VERSION, f"the record is of model version {recorded}, and no sentence says more"
+        return
+    model = " ".join((ROOT / "docs" / "model.md").read_text(encoding="utf-8").split())  # line breaks as spaces
+    assert counts.group(0) in model, counts.group(0)
 
 
 def test_user_docs_have_no_issue_numbers_and_no_paths_outside_the_repository():
