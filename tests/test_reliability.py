@@ -736,9 +736,15 @@ def check_results(work: Path):
     return problems, temps
 
 
+ENVIRONMENT_PROVENANCE = ("created", "git_commit", "numba_threads", "python", "numpy", "numba", "h5py", "platform")
+
+
 def h5_differences(a: Path, b: Path) -> list[str]:
     """Differences between two ecmfate files: every dataset bit for bit, every attribute
-    (the provenance record without its 'created' time and git state)."""
+    (the provenance record without what describes the run's moment and environment: its 'created'
+    time, git state, thread count and interpreter/library versions and platform; two virtualenvs of one
+    checkout can be built by different interpreters, e.g. pyenv's python3 and /usr/bin/python3, and a
+    numerical effect of that shows in the datasets)."""
     def flat(path):
         out = {}
         with h5py.File(path, "r") as f:
@@ -746,7 +752,7 @@ def h5_differences(a: Path, b: Path) -> list[str]:
                 for k, v in obj.attrs.items():
                     if k == "provenance":
                         v = {kk: vv for kk, vv in json.loads(v).items()
-                             if kk not in ("created", "git_commit", "numba_threads")}
+                             if kk not in ENVIRONMENT_PROVENANCE}
                     out[f"{name}@{k}"] = repr(v)
             attrs("/", f)
 

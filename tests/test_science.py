@@ -16,6 +16,7 @@ marked ``paper`` and ``slow``: the default ``pytest`` (``make test``) deselects 
 """
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -418,3 +419,29 @@ def test_a_small_dynamic_tissue_keeps_the_papers_resolution_and_density():
     # the paper's density is 185 fibres here; the runaway reached 1275, with 2700 links
     assert inj.n_fibers < end.n_fibers <= 2 * p.n_fibers, (inj.n_fibers, end.n_fibers)
     assert end.n_links <= 2 * end.n_fibers
+
+
+def test_a_pic_grid_much_finer_than_the_papers_stops_the_fibre_runaway_in_bounded_time():
+    """The same chain with N_Omega forced to 1444 (boxes of 0.10 units instead of Table 1's 0.90): the
+    densities are spikes with gaps between agents, nu_f's density stop never engages and the fibres
+    run away (earlier: 185 -> 1275 fibres and 2700 links within 8 t_ref, one step per 10-220 s by the
+    end). The reconstruction now stops with a SimulationError that names the count, the limit and the
+    grid as soon as the fibres exceed FIBER_DENSITY_LIMIT x n_fibers: at step 8 of 12 here (20 s with
+    the homeostasis). The guard dropped, this test fails: the 12 steps finish (about 10 s more, 432
+    fibres and 455 links at the end) and nothing is raised."""
+    p = Params(chi_l=0.35, nu_d=0.1, domain_area=150.0, t_homeostasis=8.0, t_reconstruction=0.6,
+               nu_f=2.0, P_f=0.5, nu_D=0.5, N_omega=1444)
+    assert (p.N_omega, p.n_fibers) == (1444, 185)
+    hom = protocols.homeostasis(p, 3)
+    end = hom.snapshots[-1]
+    assert end.n_fibers == 185 and end.t == pytest.approx(8.0)  # no fibre insemination before the cut
+    pre, inj = protocols.injure(end, p)
+    assert inj.n_fibers < 185
+    with pytest.raises(protocols.SimulationError) as err:
+        protocols.reconstruct(pre, inj, p, 3)
+    msg = str(err.value)
+    m = re.search(r"reconstruction failed at t = ([\d.]+) t_ref \(step (\d+)\): (\d+) fibre elements in 150 units "
+                  r"of area, more than 2 x n_fibers = 370: nu_f's density stop did not hold \(PIC boxes of 0.104 "
+                  r"units each, N_omega = 1444; Table 1's are 0.9; N_omega = 0 derives", msg)
+    assert m, msg
+    assert 8.0 < float(m.group(1)) < 8.6 and 370 < int(m.group(3)) < 470, msg  # one step past the limit

@@ -193,20 +193,36 @@ def test_rerun_model_parameter_reruns_dependants(smoke_run):
     assert jobs.get("homeostasis") == 3 and jobs.get("reconstruct") == 24
 
 
+# What the installed-package run builds: one tissue's chain (the regular one, the cheapest) and every
+# kind of rule on it: homeostasis, injury, reconstruction with its quantifiers, a Upsilon figure, a
+# snapshot figure, the model figure, a video, an appendix figure and Table 1. The whole smoke
+# workflow already runs in `smoke_run` (from the README's command) and again in the kill drill; a third
+# full run here cost about 4 minutes of the suite's time and checked nothing more about the install.
+PIP_TARGETS = ["results/figures/fig5_upsilon_regular.png", "results/figures/fig3_regular.png",
+               "results/figures/fig1_model.png", "results/videos/S1.mp4", "results/figures/figA1_potential.png",
+               "results/tables/table1_parameters.csv"]
+
+
 @pytest.mark.slow
 def test_pip_install_then_snakemake_without_path(tmp_path):
     """`pip install .` (not editable) into a new virtualenv, then that venv's bin/snakemake on the
-    smoke config, from a clean copy with no virtualenv on PATH: every rule runs the installed package."""
+    smoke config, from a clean copy with no virtualenv on PATH: every kind of rule runs the installed
+    package (:data:`PIP_TARGETS`: the regular tissue's chain and a figure of each kind)."""
     work = clean_copy(tmp_path / "work")
     venv = tmp_path / "venv"
     run_logged(["python3", "-m", "venv", str(venv)], tmp_path,
                tmp_path / "venv.log")
     run_logged([str(venv / "bin/python"), "-m", "pip", "install", "--quiet", "."], work, tmp_path / "pip.log")
     snake = venv / "bin/snakemake"
-    run_logged([str(snake), "--cores", "2", *SMOKE], work, tmp_path / "snakemake.log",
-               NUMBA_CACHE_DIR=str(work / ".numba_cache"))
-    missing = [f for f in expected_outputs(work) if not (work / f).is_file()]
+    run_logged([str(snake), "--cores", "2", *PIP_TARGETS, *SMOKE], work, tmp_path / "snakemake.log",
+               NUMBA_CACHE_DIR=str(work / ".numba_cache"))  # targets first: --configfile takes every name after it
+    chain = [f for f in expected_outputs(work) if "/regular/" in f and "nuD~0.5" in f]
+    assert len(chain) == 8  # 4 reconstructions and their quantifiers
+    expected = [*PIP_TARGETS, *chain, "results/homeostasis/regular/seed~1.h5", "results/injured/regular/seed~1.h5"]
+    missing = [f for f in expected if not (work / f).is_file()]
     assert not missing, missing
+    # only the regular tissue ran: the targets did not pull in the rest of the grid
+    assert not (work / "results/homeostasis/dynamic").exists()
     # the jobs ran the installed copy of the package, not this checkout's sources
     log = (tmp_path / "snakemake.log").read_text()
     assert "command not found" not in log

@@ -27,7 +27,7 @@ import numpy as np
 
 from . import rng as rng_mod
 from .neighbours import crossing_pairs
-from .params import Params
+from .params import PAPER_AREA, PAPER_N_OMEGA, Params
 from .state import Tissue, wrap_positions
 
 __all__ = ["initial_network", "seed_cells", "homeostasis", "injure", "reconstruct", "timeseries_of", "SimulationError",
@@ -167,6 +167,27 @@ def _snapshot_steps(n_steps: int, dt: float, every: float, times) -> set[int]:
 
 
 # ---------------------------------------------------------------------- stepping
+#: A reconstruction stops (SimulationError) when the tissue holds more than this many times the fibre
+#: elements it started the homeostasis with (``n_fibers``, Table 1's density). Not in the paper: a
+#: numerical safety. nu_f's density stop psi((1 - rho/rho_s)/h_s) keeps every run of the paper's grid
+#: below 0.95 of that count (the densest, regular nu_f* 2, P_f 0.5: 1508 of 1603); a count beyond
+#: twice it means the stop did not hold, as on a PIC grid much finer than Table 1's boxes (N_omega
+#: forced to 1444 on 150 units: every gap between agents reads as an edge, and the fibres ran away to
+#: 7x the density, each step slower than the last; docs/performance.md).
+FIBER_DENSITY_LIMIT = 2.0
+
+
+def _check_fiber_density(tissue: Tissue, params: Params) -> None:
+    limit = FIBER_DENSITY_LIMIT * params.n_fibers
+    if tissue.n_fibers > limit:
+        box = params.domain_area / params.N_omega
+        raise SimulationError(
+            f"{tissue.n_fibers} fibre elements in {params.domain_area:g} units of area, more than "
+            f"{FIBER_DENSITY_LIMIT:g} x n_fibers = {limit:g}: nu_f's density stop did not hold (PIC boxes of "
+            f"{box:.3g} units each, N_omega = {params.N_omega}; Table 1's are {PAPER_AREA / PAPER_N_OMEGA:.3g}; "
+            f"N_omega = 0 derives the paper's box size)")
+
+
 def _run_phase(tissue: Tissue, params: Params, gen: np.random.Generator, duration: float, phase: str,
                injury_processes: bool, cell_cap: int | None, label: str, progress: bool):
     """Advance ``tissue`` by ``duration``; returns (snapshots taken, time-series rows)."""
@@ -190,6 +211,7 @@ def _run_phase(tissue: Tissue, params: Params, gen: np.random.Generator, duratio
                     tissue.remove_cells(np.arange(tissue.n_cells) >= cell_cap)
             if injury_processes:
                 events.inseminate_fibers(tissue, f, params, gen)
+                _check_fiber_density(tissue, params)
                 events.inseminate_signals(tissue, f, params, gen)
                 events.kill_signals(tissue, params, gen)
             events.grow_cells(tissue, params, gen)
