@@ -96,7 +96,10 @@ def test_smoke_workflow_produces_every_output(smoke_run):
             assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         elif p.suffix == ".pdf":
             assert p.read_bytes()[:5] == b"%PDF-"
-    assert elapsed < 300, f"smoke workflow took {elapsed:.0f} s (target: <= 300 s on 2 cores)"
+    # a crawl guard, not a timing claim (those are in docs/performance.md): 264 s on a quiet 2-core machine
+    # at model version 11 and 386 s with simulations beside it, so the old bound of 300 s failed on a
+    # loaded machine; a crawling minimiser (the forced-grid chain: 10-220 s per step) is far beyond 900
+    assert elapsed < 900, f"smoke workflow took {elapsed:.0f} s (about 260 s on a quiet 2-core machine)"
     # every reconstruction's quantifier CSV has the rows of every snapshot of its HDF5 file, both regions
     rec = work / "results/reconstruction/regular/nuf~2_Pf~0.5_nuD~0.5/seed~1.h5"
     with h5py.File(rec) as h:
