@@ -3,8 +3,9 @@ numerical health, bad files, unwritable outputs.
 
 Fast drills (configs, files, numerics, disk) run ecmfate on a small tissue (side 12) in a few
 seconds each. The slow ones reuse the session's uninterrupted smoke run (``smoke_run``, shared
-with test_workflow.py through tests/workflow_helpers.py) as the reference, and add one smoke
-run killed three times and resumed, and a ``--cores 1`` run of one tissue's reconstructions.
+with test_workflow.py through tests/workflow_helpers.py) as the reference, and add a copy of it
+with one tissue's chain and the tables, figures and videos removed, whose rebuild is killed three
+times and resumed, and a ``--cores 1`` run of one tissue's reconstructions.
 """
 
 import json
@@ -36,6 +37,7 @@ from workflow_helpers import (  # noqa: E402
     expected_outputs,
     planned_outputs,
     snakemake,
+    snakemake_exe,
 )
 
 from ecmfate import io  # noqa: E402
@@ -859,12 +861,13 @@ def _run_and_kill(work: Path, stage: str, delay: float) -> dict:
     t_start = time.time()
     seen = {}
     with open(work / f"kill-{stage}.out", "w") as fh:
-        proc = subprocess.Popen([SNAKEMAKE, "--cores", "2", *SMOKE], cwd=work, env=env(), stdout=fh,
+        proc = subprocess.Popen([snakemake_exe(work), "--cores", "2", *SMOKE], cwd=work, env=env(), stdout=fh,
                                 stderr=subprocess.STDOUT, start_new_session=True)
         hit = None
         while proc.poll() is None and hit is None:
             now = time.monotonic()
-            enough = stage != "simulation" or len(list((work / "results/reconstruction").rglob("*.h5"))) >= 3
+            enough = stage != "simulation" or sum(p.stat().st_mtime >= t_start for p in
+                                                  (work / "results/reconstruction").rglob("*.h5")) >= 3
             for log in _running_jobs(work, t_start)[stage] if enough else []:
                 seen.setdefault(log, now)
                 if now - seen[log] >= delay:
@@ -893,13 +896,42 @@ def _run_and_kill(work: Path, stage: str, delay: float) -> dict:
     return rec
 
 
+#: what the kill drill removes from a copy of the finished smoke run and has the workflow redo: one
+#: tissue's whole chain (homeostasis, injury, reconstructions, quantifiers) and everything made from the
+#: whole grid (tables, figures, videos); the other tissues' simulations stay, as a resumed study finds them
+KILL_DRILL_REDO = tuple(f"results/{stage}/regular" for stage in ("homeostasis", "injured", "reconstruction",
+                                                                "quantifiers")) + \
+    ("results/tables", "results/figures", "results/videos")
+
+
+def resumable_copy(ref: Path, dest: Path, redo=KILL_DRILL_REDO) -> Path:
+    """A clean copy holding the finished run ``ref`` with the folders ``redo`` (under results/) removed:
+    its results, logs, Snakemake's records (.snakemake/metadata) and JIT cache copied with their times,
+    and its virtualenv linked, so that the simulations' commands are the ones Snakemake recorded (they
+    name the interpreter; another virtualenv would rerun them all). The figure rules' recorded inputs
+    name the package files by the copy's path and so differ: KILL_DRILL_REDO holds every figure.
+    Snakemake then plans exactly the removed outputs and what is made from them."""
+    work = clean_copy(dest)
+    for name in ("results", "logs", ".snakemake/metadata", ".numba_cache"):
+        shutil.copytree(ref / name, work / name, symlinks=True, dirs_exist_ok=True)
+    (work / ".venv").symlink_to(ref / ".venv", target_is_directory=True)
+    (work / "results/report.html").unlink(missing_ok=True)  # `make figures`'s report, no workflow output
+    for folder in redo:
+        rel = Path(folder).relative_to("results")
+        for gone in (work / folder, work / "logs" / rel, work / "logs/benchmarks" / rel):
+            shutil.rmtree(gone, ignore_errors=True)
+    return work
+
+
 @pytest.fixture(scope="module")
 def kill_drill(smoke_run, tmp_path_factory):
     """The smoke workflow killed (-9, whole process group) mid-simulation, mid-aggregation and
-    mid-figure, each time resumed with the same command, then run to the end."""
+    mid-figure, each time resumed with the same command, then run to the end; it starts from the
+    finished smoke run with KILL_DRILL_REDO removed (:func:`resumable_copy`), a study partly done."""
     ref = smoke_run[0]
-    work = clean_copy(tmp_path_factory.mktemp("killed"))
-    copy_numba_cache(ref, work)
+    work = resumable_copy(ref, tmp_path_factory.mktemp("killed"))
+    t_seeded = time.time()
+    planned_at_start = planned_outputs(work, *SMOKE)
     t0 = time.monotonic()
     # a smoke reconstruction job lives ~1-3 s (start-up included) on an idle machine: kill it 0.2 s in
     records = [_run_and_kill(work, "simulation", 0.2), _run_and_kill(work, "aggregation", 0.0),
@@ -910,7 +942,8 @@ def kill_drill(smoke_run, tmp_path_factory):
     (work / "kill_drill.json").write_text(json.dumps({"seconds": seconds, "records": [
         {k: (sorted(v) if isinstance(v, set) else v) for k, v in r.items() if k != "stat"} for r in records]},
         indent=1, default=str))
-    return {"work": work, "ref": ref, "records": records, "final": final, "seconds": seconds}
+    return {"work": work, "ref": ref, "records": records, "final": final, "seconds": seconds,
+            "t_seeded": t_seeded, "planned_at_start": planned_at_start}
 
 
 @pytest.mark.slow
@@ -968,12 +1001,28 @@ def test_resumed_run_completes_with_readable_results(kill_drill):
 
 
 @pytest.mark.slow
+def test_the_drill_redoes_what_was_removed_and_nothing_else(kill_drill):
+    """The copy the drill starts from plans the removed tissue's chain and what is made from the whole
+    grid, and none of the simulations it kept."""
+    planned = kill_drill["planned_at_start"]
+    outside = sorted(f for f in planned if f.startswith("results/") and not f.startswith(KILL_DRILL_REDO))
+    assert outside == []
+    assert "results/homeostasis/regular/seed~1.h5" in planned
+    assert len([f for f in planned if f.startswith("results/reconstruction/")]) == 8
+    assert {"results/tables/upsilon.csv", "results/figures/fig1_model.png", "results/videos/S4.mp4"} <= planned
+
+
+@pytest.mark.slow
 def test_resumed_run_equals_uninterrupted_run(kill_drill):
     ref, work = kill_drill["ref"], kill_drill["work"]
     files = data_files(ref)
     # 3 homeostases, 3 injuries, 24 reconstructions (the videos reuse grid runs since issue 11)
     assert len([f for f in files if f.endswith(".h5")]) >= 3 + 3 + 24
     assert data_differences(ref, work, files) == []
+    # and the files compared are, for the removed tissue and the tables, the drill's own, not copies
+    redone = [f for f in files if f.startswith(KILL_DRILL_REDO)]
+    assert len([f for f in redone if f.endswith(".h5")]) == 1 + 1 + 8
+    assert [f for f in redone if (work / f).stat().st_mtime < kill_drill["t_seeded"]] == []
 
 
 # =============================================================== 3. determinism

@@ -45,14 +45,18 @@ def env(**extra):
 _env = env  # the name test_workflow.py used
 
 
+def snakemake_exe(workdir) -> str:
+    """The copy's own ``.venv/bin/snakemake`` when it has one (made by ``make figures``), else this
+    interpreter's."""
+    own = Path(workdir) / ".venv" / "bin" / "snakemake"
+    return str(own) if own.is_file() else SNAKEMAKE
+
+
 def snakemake(workdir, *args, check=True, timeout=900, exe=None):
     """``snakemake ARGS`` in workdir: the copy's own ``.venv/bin/snakemake`` when it has one (made by
     ``make figures``), else this interpreter's; ``exe`` picks another."""
-    if exe is None:
-        own = Path(workdir) / ".venv" / "bin" / "snakemake"
-        exe = str(own) if own.is_file() else SNAKEMAKE
-    proc = subprocess.run([exe, *args], cwd=workdir, env=env(), capture_output=True, text=True,
-                          timeout=timeout)
+    proc = subprocess.run([exe or snakemake_exe(workdir), *args], cwd=workdir, env=env(), capture_output=True,
+                          text=True, timeout=timeout)
     if check and proc.returncode != 0:
         raise AssertionError(f"snakemake {' '.join(args)} failed ({proc.returncode}):\n{proc.stdout[-4000:]}\n"
                              f"{proc.stderr[-6000:]}")
