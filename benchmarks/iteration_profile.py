@@ -5,9 +5,10 @@
 
 Runs ``ecmfate reconstruct`` on an injured tissue for ``--t`` reference times under cProfile (the
 numba kernels appear as their own entries: a call into a compiled dispatcher is profiled as a C
-call) and prints the relax iterations, the time per iteration, and the share of the minimiser's own
-time (``mechanics.minimiser.relax``, cumulative) spent in each of the ``--top`` most expensive functions
-below it (their own time, ``tottime``), kernels and Python alike. Run it on a quiet machine: the
+call) and prints the relax iterations, the time per iteration, and, for the ``--top`` most expensive
+functions reached from ``mechanics.minimiser.relax`` (kernels and Python alike), their own time
+(``tottime``) as a share of the relaxes' cumulative time. A function also called outside the relax
+(a NumPy reduction, say) counts with all its calls, so its share is an upper bound. Run it on a quiet machine: the
 shares are the figures to compare (cProfile adds about the same overhead to every call).
 """
 

@@ -34,6 +34,7 @@ os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
+from link_events import _clear  # noqa: E402 (benchmarks/, the script's folder)
 
 from ecmfate import io, mechanics, protocols, rng  # noqa: E402
 from ecmfate.mechanics import minimiser  # noqa: E402
@@ -94,9 +95,9 @@ def main(argv=None) -> int:
                 minimiser._loop_lbfgs = default_loop
             return out, info.iterations, info.residual
         nl = copy.deepcopy(nl)
-        nl.solver_history = ((0, 0, b"", b""), ())
+        _clear(nl)
         mid, first = real_relax(t.copy(), p.replace(solver_kink_smoothing=value), nl)
-        nl.solver_history = ((0, 0, b"", b""), ())
+        _clear(nl)
         out, info = real_relax(mid, p, nl)
         return out, first.iterations + info.iterations, info.residual
 
