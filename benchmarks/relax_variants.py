@@ -2,6 +2,7 @@
 time goes").
 
     python benchmarks/relax_variants.py RUN.h5 --snapshot 42 --steps 40 [--variant h0:C,A] [--variant smooth:D]
+        [--variant newton:K,ETA[,lbfgs][,fixed]]
 
 Continues a reconstruction from one of its snapshots for ``--steps`` steps of the protocol's own loop
 (``protocols._run_phase``) and at every step replays the step's relax from the same warm start (a
@@ -15,10 +16,16 @@ copy of its input and of the neighbour lists with their memory), one replay per 
 * ``smooth:D``: a continuation in the kink smoothing: relax at solver_kink_smoothing = D, then at the
   run's own value from there (the L-BFGS memory cleared before each, as it belongs to another
   objective); iterations of both stages counted.
+* ``newton:K,ETA``: a truncated-Newton direction instead of the two-loop recursion's (:class:`Newton`:
+  at most K Hessian products by forward differences of the reduced gradient, CG stopped at
+  |res| <= ETA |r|); ``lbfgs``: the L-BFGS recursion as CG's preconditioner instead of gamma M;
+  ``fixed``: the products reuse the links' tangent projector of the current iterate instead of
+  preparing one at z + eps p. The line search, the projections and the stopping test are the loop's.
 
 The protocol's own relax, which drives the trajectory, is the unpatched default. Prints per
 variant: total and median iterations, steps ending above solver_residual_rtol, seconds, and the
-median and largest energy difference (W_delta of the run's own smoothing) from the default's result.
+median and largest energy difference (W_delta of the run's own smoothing) from the default's result,
+and for each Newton variant its Hessian products, CG exits at negative curvature and L-BFGS fallbacks.
 """
 
 from __future__ import annotations
@@ -26,6 +33,7 @@ from __future__ import annotations
 import argparse
 import copy
 import inspect
+import math
 import os
 import sys
 import time
@@ -48,15 +56,97 @@ PATCH = (
 )
 
 
-def _patched_loop():
+NEWTON_PATCH = (("d = hist.direction(r, gamma, Mw)", "d = NEWTON_DIRECTION(c, r, gamma, Mw, hist)"),)
+
+
+def _patched_loop(patches=PATCH, **names):
     src = inspect.getsource(minimiser._loop_lbfgs)
-    for old, new in PATCH:
+    for old, new in patches:
         if old not in src:
             raise SystemExit(f"relax_variants: minimiser._loop_lbfgs no longer contains {old.strip()!r}")
         src = src.replace(old, new)
-    namespace = dict(minimiser.__dict__, H0_CELL_SCALE=1.0, H0_ANGLE_SCALE=1.0)
+    namespace = dict(minimiser.__dict__, H0_CELL_SCALE=1.0, H0_ANGLE_SCALE=1.0, **names)
     exec(compile(src, minimiser.__file__, "exec"), namespace)  # noqa: S102 - a benchmark's own patch
     return namespace
+
+
+class Newton:
+    """A truncated-Newton direction for the patched loop (``--variant newton:K,ETA``): preconditioned
+    CG on H d = r over the links' tangent space, H the Hessian of the reduced gradient r (the
+    residual's, :func:`ecmfate.mechanics.stationarity._residual`), each product H p by a forward
+    difference of r (one energy, gradient and residual evaluation at z + eps p, the largest
+    displacement of eps p 1e-6 length units, far below the kink smoothing), preconditioner gamma M
+    (the L-BFGS scaling), every preconditioned residual projected onto the tangent space as the loop
+    projects its directions. At most K products; stops when |res| <= ETA |r| or at a direction of
+    negative curvature (then the CG iterate so far, or the L-BFGS direction if there is none)."""
+
+    def __init__(self, max_products: int, eta: float, lbfgs_preconditioner: bool = False,
+                 fixed_projector: bool = False):
+        self.K, self.eta = int(max_products), float(eta)
+        self.lbfgs_preconditioner, self.fixed_projector = lbfgs_preconditioner, fixed_projector
+        self.products = self.negative = self.fallbacks = 0
+
+    def _precondition(self, c, res, gamma, Mw, hist, n, m):
+        if self.lbfgs_preconditioner and hist.count:
+            return self._tangent(c, hist.direction(res, gamma, Mw), n, m)
+        return self._tangent(c, gamma * Mw * res, n, m)
+
+    def _reduced_gradient(self, c, X, Y, th):
+        p = c.params
+        dirs = minimiser.directions(th)
+        _, gX, gY, gth = minimiser._eval(X, c.R, Y, th, c.Wk, c.pairs, c.L, p, c.nl, True, p.solver_kink_smoothing,
+                                         dirs)
+        prepared = c.prepared if self.fixed_projector else None
+        if len(c.pairs) and not self.fixed_projector:
+            prepared = minimiser._links_prepare(th, c.pairs, c.ell, p.solver_theta_factor, c.starts,
+                                                minimiser.DIRECT_MAX_LINKS, *dirs)
+        _, rX, gTY, gTth = minimiser._residual(X, c.R, Y, th, gX, gY, gth, c.pairs, c.ell, c.starts, c.L, p, c.nl,
+                                               c.mu.copy(), prepared=prepared)
+        return np.concatenate([rX.ravel(), gTY.ravel(), gTth])
+
+    def _tangent(self, c, v, n, m):
+        if len(c.pairs):
+            w = c.params.solver_theta_factor
+            vY = v[2 * n:2 * n + 2 * m].reshape(m, 2)
+            vth = v[2 * n + 2 * m:]
+            vth /= w
+            minimiser._tangent_links_prepared(c.pairs, c.ell, w, vY, vth, np.zeros((len(c.pairs), 2)),
+                                              minimiser.CG_RTOL, minimiser.CG_MAX_ITER, c.starts, *c.prepared)
+            vth *= w
+        return v
+
+    def __call__(self, c, r, gamma, Mw, hist):
+        n, m = len(c.X), len(c.Y)
+        d = np.zeros_like(r)
+        res = r.copy()
+        z = self._precondition(c, res, gamma, Mw, hist, n, m)
+        pdir = z.copy()
+        rz = float(res @ z)
+        r_norm = math.sqrt(float(r @ r))
+        for _ in range(self.K):
+            eps = 1e-6 / max(float(np.max(np.abs(pdir))), 1e-300)
+            Xp = c.X + eps * pdir[:2 * n].reshape(n, 2)
+            Yp = c.Y + eps * pdir[2 * n:2 * n + 2 * m].reshape(m, 2)
+            thp = c.th + eps * pdir[2 * n + 2 * m:]
+            Hp = (self._reduced_gradient(c, Xp, Yp, thp) - r) / eps
+            self.products += 1
+            curv = float(pdir @ Hp)
+            if curv <= 0.0:
+                self.negative += 1
+                break
+            a = rz / curv
+            d += a * pdir
+            res -= a * Hp
+            if math.sqrt(float(res @ res)) <= self.eta * r_norm:
+                break
+            z = self._precondition(c, res, gamma, Mw, hist, n, m)
+            rz_new = float(res @ z)
+            pdir = z + (rz_new / rz) * pdir
+            rz = rz_new
+        if not np.any(d):
+            self.fallbacks += 1
+            return hist.direction(r, gamma, Mw)
+        return d
 
 
 def main(argv=None) -> int:
@@ -74,18 +164,30 @@ def main(argv=None) -> int:
             variants[v] = (kind, tuple(float(x) for x in value.split(",")))
         elif kind == "smooth":
             variants[v] = (kind, float(value))
+        elif kind == "newton":
+            k_, eta_, *flags = value.split(",")
+            variants[v] = (kind, Newton(int(k_), float(eta_), "lbfgs" in flags, "fixed" in flags))
         else:
-            ap.error(f"--variant {v}: expected h0:C,A or smooth:D")
+            ap.error(f"--variant {v}: expected h0:C,A, smooth:D or newton:K,ETA")
     run = io.read_run(a.run)
     params = run.params
     tissue = run.snapshots[a.snapshot].copy()
     print(f"t = {tissue.t:g}: {tissue.n_cells} cells, {tissue.n_fibers} fibres, {tissue.n_links} links")
     patched = _patched_loop()
+    newton_loops = {name: _patched_loop(NEWTON_PATCH, NEWTON_DIRECTION=value)["_loop_lbfgs"]
+                    for name, (kind, value) in variants.items() if kind == "newton"}
     default_loop = minimiser._loop_lbfgs
     real_relax = mechanics.relax
     rows = []
 
     def replay(kind, value, t, p, nl):
+        if kind == "newton":
+            minimiser._loop_lbfgs = newton_loops[next(k for k, v in variants.items() if v[1] is value)]
+            try:
+                out, info = real_relax(t.copy(), p, copy.deepcopy(nl))
+            finally:
+                minimiser._loop_lbfgs = default_loop
+            return out, info.iterations, info.residual
         if kind == "h0":
             minimiser._loop_lbfgs = patched["_loop_lbfgs"]
             patched["H0_CELL_SCALE"], patched["H0_ANGLE_SCALE"] = value
@@ -132,6 +234,10 @@ def main(argv=None) -> int:
                             df[f"s {k}"].sum(), np.median(diff[k]), np.max(np.abs(diff[k]))] for k in keys},
                        index=["total iterations", "median iterations", f"steps above rho {rtol:g}", "seconds",
                               "median energy diff. %", "largest |energy diff.| %"]).round(3).to_string())
+    for name, (kind, value) in variants.items():
+        if kind == "newton":
+            print(f"{name}: {value.products} Hessian products, {value.negative} CG exits at negative curvature, "
+                  f"{value.fallbacks} L-BFGS fallbacks")
     return 0
 
 
