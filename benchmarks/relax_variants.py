@@ -20,12 +20,16 @@ copy of its input and of the neighbour lists with their memory), one replay per 
   at most K Hessian products by forward differences of the reduced gradient, CG stopped at
   |res| <= ETA |r|); ``lbfgs``: the L-BFGS recursion as CG's preconditioner instead of gamma M;
   ``fixed``: the products reuse the links' tangent projector of the current iterate instead of
-  preparing one at z + eps p. The line search, the projections and the stopping test are the loop's.
+  preparing one at z + eps p; ``cheapS``: products at about the cost of one gradient
+  (:class:`CheapProducts`: the projector of z, the contacts' touching set and multipliers of z, S
+  warm Gauss-Seidel sweeps instead of the 50-sweep contact solve). The line search, the
+  projections and the stopping test are the loop's.
 
 The protocol's own relax, which drives the trajectory, is the unpatched default. Prints per
-variant: total and median iterations, steps ending above solver_residual_rtol, seconds, and the
-median and largest energy difference (W_delta of the run's own smoothing) from the default's result,
-and for each Newton variant its Hessian products, CG exits at negative curvature and L-BFGS fallbacks.
+variant: total and median iterations, steps ending above solver_residual_rtol, CPU seconds (process
+time of this single-threaded process, so that other jobs beside it do not enter), and the median and
+largest energy difference (W_delta of the run's own smoothing) from the default's result, and for
+each Newton variant its Hessian products, CG exits at negative curvature and L-BFGS fallbacks.
 """
 
 from __future__ import annotations
@@ -43,9 +47,11 @@ os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 from link_events import _clear  # noqa: E402 (benchmarks/, the script's folder)
+from numba import njit  # noqa: E402
 
 from ecmfate import io, mechanics, protocols, rng  # noqa: E402
 from ecmfate.mechanics import minimiser  # noqa: E402
+from ecmfate.mechanics.periodic import image  # noqa: E402
 
 PATCH = (
     ("    Mw = np.concatenate([np.ones(2 * n + 2 * m), np.full(m, w_th)])\n",
@@ -70,6 +76,94 @@ def _patched_loop(patches=PATCH, **names):
     return namespace
 
 
+@njit(cache=True)
+def _contact_face(X, R, cc, L, gap_tol, act):
+    """The touching pairs of :func:`ecmfate.mechanics.stationarity._contact_nnls` at X (act[p] = 1)."""
+    for p in range(cc.shape[0]):
+        i, j = cc[p, 0], cc[p, 1]
+        dx = image(X[i, 0] - X[j, 0], L)
+        dy = image(X[i, 1] - X[j, 1], L)
+        s = R[i] + R[j]
+        dist = math.sqrt(dx * dx + dy * dy)
+        act[p] = 0 if s <= 0.0 or dist <= 0.0 or (dist - s) / s > gap_tol else 1
+
+
+@njit(cache=True)
+def _contact_nnls_from(X, cc, L, gX, act, lam, sweeps, rX):
+    """_contact_nnls's projected Gauss-Seidel on the touching pairs ``act``, started from the
+    multipliers ``lam`` (updated in place) for exactly ``sweeps`` sweeps: the same map at z and at
+    z + eps p, so that a difference of its results is a derivative."""
+    np_ = cc.shape[0]
+    ux = np.zeros(np_)
+    uy = np.zeros(np_)
+    for i in range(X.shape[0]):
+        rX[i, 0] = gX[i, 0]
+        rX[i, 1] = gX[i, 1]
+    for p in range(np_):
+        if act[p] == 0:
+            continue
+        i, j = cc[p, 0], cc[p, 1]
+        dx = image(X[i, 0] - X[j, 0], L)
+        dy = image(X[i, 1] - X[j, 1], L)
+        dist = math.sqrt(dx * dx + dy * dy)
+        ux[p] = dx / dist
+        uy[p] = dy / dist
+        rX[i, 0] -= lam[p] * ux[p]
+        rX[i, 1] -= lam[p] * uy[p]
+        rX[j, 0] += lam[p] * ux[p]
+        rX[j, 1] += lam[p] * uy[p]
+    for _ in range(sweeps):
+        for p in range(np_):
+            if act[p] == 0:
+                continue
+            i, j = cc[p, 0], cc[p, 1]
+            ra = -(rX[i, 0] * ux[p] + rX[i, 1] * uy[p]) + (rX[j, 0] * ux[p] + rX[j, 1] * uy[p])
+            new = max(lam[p] - 0.5 * ra, 0.0)
+            dl = new - lam[p]
+            lam[p] = new
+            rX[i, 0] -= dl * ux[p]
+            rX[i, 1] -= dl * uy[p]
+            rX[j, 0] += dl * ux[p]
+            rX[j, 1] += dl * uy[p]
+
+
+class CheapProducts:
+    """Hessian products at about the cost of one gradient: the links' tangent projector of z (its
+    factors reused), the contacts' touching set of z and their multipliers from a 50-sweep solve at
+    z, then at z and z + eps p the same ``sweeps`` warm sweeps; r(z) recomputed that way once per
+    direction, so that each product is a difference of one smooth map."""
+
+    def __init__(self, sweeps: int = 5):
+        self.sweeps = sweeps
+
+    def start(self, c):
+        p = c.params
+        cc = c.nl.cell_cell
+        self.act = np.zeros(len(cc), np.uint8)
+        _contact_face(c.X, c.R, cc, c.L, p.overlap_tol, self.act)
+        self.lam0 = np.zeros(len(cc))
+        rX = np.empty_like(c.gX)
+        _contact_nnls_from(c.X, cc, c.L, c.gX, self.act, self.lam0, 50, rX)
+        self.r0 = None
+        self.r0 = self.reduced(c, c.X, c.th, c.gX, c.gY, c.gth)
+
+    def reduced(self, c, X, th, gX, gY, gth):
+        p = c.params
+        rX = np.empty_like(gX)
+        _contact_nnls_from(X, c.nl.cell_cell, c.L, gX, self.act, self.lam0.copy(), self.sweeps, rX)
+        gTY, gTth = gY.copy(), gth.copy()
+        if len(c.pairs):
+            minimiser._tangent_links_prepared(c.pairs, c.ell, p.solver_theta_factor, gTY, gTth, c.mu.copy(),
+                                              minimiser.CG_RTOL, minimiser.CG_MAX_ITER, c.starts, *c.prepared)
+        return np.concatenate([rX.ravel(), gTY.ravel(), gTth])
+
+    def product(self, c, Xp, Yp, thp):
+        p = c.params
+        _, gX, gY, gth = minimiser._eval(Xp, c.R, Yp, thp, c.Wk, c.pairs, c.L, p, c.nl, True,
+                                         p.solver_kink_smoothing, minimiser.directions(thp))
+        return self.reduced(c, Xp, thp, gX, gY, gth)
+
+
 class Newton:
     """A truncated-Newton direction for the patched loop (``--variant newton:K,ETA``): preconditioned
     CG on H d = r over the links' tangent space, H the Hessian of the reduced gradient r (the
@@ -81,8 +175,9 @@ class Newton:
     negative curvature (then the CG iterate so far, or the L-BFGS direction if there is none)."""
 
     def __init__(self, max_products: int, eta: float, lbfgs_preconditioner: bool = False,
-                 fixed_projector: bool = False):
+                 fixed_projector: bool = False, cheap: CheapProducts | None = None):
         self.K, self.eta = int(max_products), float(eta)
+        self.cheap = cheap
         self.lbfgs_preconditioner, self.fixed_projector = lbfgs_preconditioner, fixed_projector
         self.products = self.negative = self.fallbacks = 0
 
@@ -123,12 +218,17 @@ class Newton:
         pdir = z.copy()
         rz = float(res @ z)
         r_norm = math.sqrt(float(r @ r))
+        if self.cheap is not None:
+            self.cheap.start(c)
         for _ in range(self.K):
             eps = 1e-6 / max(float(np.max(np.abs(pdir))), 1e-300)
             Xp = c.X + eps * pdir[:2 * n].reshape(n, 2)
             Yp = c.Y + eps * pdir[2 * n:2 * n + 2 * m].reshape(m, 2)
             thp = c.th + eps * pdir[2 * n + 2 * m:]
-            Hp = (self._reduced_gradient(c, Xp, Yp, thp) - r) / eps
+            if self.cheap is not None:
+                Hp = (self.cheap.product(c, Xp, Yp, thp) - self.cheap.r0) / eps
+            else:
+                Hp = (self._reduced_gradient(c, Xp, Yp, thp) - r) / eps
             self.products += 1
             curv = float(pdir @ Hp)
             if curv <= 0.0:
@@ -166,7 +266,8 @@ def main(argv=None) -> int:
             variants[v] = (kind, float(value))
         elif kind == "newton":
             k_, eta_, *flags = value.split(",")
-            variants[v] = (kind, Newton(int(k_), float(eta_), "lbfgs" in flags, "fixed" in flags))
+            cheap = next((CheapProducts(int(f[5:])) for f in flags if f.startswith("cheap")), None)
+            variants[v] = (kind, Newton(int(k_), float(eta_), "lbfgs" in flags, "fixed" in flags, cheap))
         else:
             ap.error(f"--variant {v}: expected h0:C,A, smooth:D or newton:K,ETA")
     run = io.read_run(a.run)
@@ -207,13 +308,13 @@ def main(argv=None) -> int:
         row = {}
         if nl is not None:
             for name, (kind, value) in variants.items():
-                t0 = time.perf_counter()
+                t0 = time.process_time()
                 out, its, rho = replay(kind, value, t, p, nl)
-                row.update({f"it {name}": its, f"rho {name}": rho, f"s {name}": time.perf_counter() - t0,
+                row.update({f"it {name}": its, f"rho {name}": rho, f"s {name}": time.process_time() - t0,
                             f"E {name}": mechanics.energy(out, p, smoothing=p.solver_kink_smoothing)})
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         out, info = real_relax(t, p, nl)
-        row.update({"it default": info.iterations, "rho default": info.residual, "s default": time.perf_counter() - t0,
+        row.update({"it default": info.iterations, "rho default": info.residual, "s default": time.process_time() - t0,
                     "E default": mechanics.energy(out, p, smoothing=p.solver_kink_smoothing)})
         rows.append(row)
         return out, info
@@ -232,7 +333,7 @@ def main(argv=None) -> int:
     diff = {k: 100 * (df[f"E {k}"] / df["E default"] - 1) for k in keys}
     print(pd.DataFrame({k: [df[f"it {k}"].sum(), df[f"it {k}"].median(), int((df[f"rho {k}"] > rtol).sum()),
                             df[f"s {k}"].sum(), np.median(diff[k]), np.max(np.abs(diff[k]))] for k in keys},
-                       index=["total iterations", "median iterations", f"steps above rho {rtol:g}", "seconds",
+                       index=["total iterations", "median iterations", f"steps above rho {rtol:g}", "CPU seconds",
                               "median energy diff. %", "largest |energy diff.| %"]).round(3).to_string())
     for name, (kind, value) in variants.items():
         if kind == "newton":
