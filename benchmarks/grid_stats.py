@@ -2,9 +2,11 @@
 "Version 10 on the whole grid").
 
 For every reconstruction file under ROOT/results/reconstruction: the sum of ``relax_iterations``
-over its records, the steps at the iteration cap (``solver_max_iter``), the steps whose
-``relax_residual`` ρ ends above ``solver_residual_rtol``, the largest ρ, and the job's wall time from
-ROOT/logs/benchmarks (quantifiers included). Then the six slowest jobs and the other jobs' times.
+over its time-series records (one row every ``record_every`` steps, 5 by default: a sample of about
+a fifth of the job's relax iterations, the same fraction in every job), the steps at the iteration
+cap (``solver_max_iter``), the steps whose ``relax_residual`` ρ ends above ``solver_residual_rtol``,
+the largest ρ, and the job's wall time from ROOT/logs/benchmarks (quantifiers included). Then the
+six slowest jobs and the other jobs' times.
 
 Run:  .venv/bin/python benchmarks/grid_stats.py ROOT   (ROOT: the clone that ran `make figures`)
 """
