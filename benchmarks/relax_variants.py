@@ -2,7 +2,7 @@
 time goes").
 
     python benchmarks/relax_variants.py RUN.h5 --snapshot 42 --steps 40 [--variant h0:C,A] [--variant smooth:D]
-        [--variant newton:K,ETA[,lbfgs][,fixed]]
+        [--variant newton:K,ETA[,lbfgs][,fixed][,cheapS]]
 
 Continues a reconstruction from one of its snapshots for ``--steps`` steps of the protocol's own loop
 (``protocols._run_phase``) and at every step replays the step's relax from the same warm start (a
@@ -144,7 +144,6 @@ class CheapProducts:
         self.lam0 = np.zeros(len(cc))
         rX = np.empty_like(c.gX)
         _contact_nnls_from(c.X, cc, c.L, c.gX, self.act, self.lam0, 50, rX)
-        self.r0 = None
         self.r0 = self.reduced(c, c.X, c.th, c.gX, c.gY, c.gth)
 
     def reduced(self, c, X, th, gX, gY, gth):
