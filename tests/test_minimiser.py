@@ -390,6 +390,43 @@ def test_contact_nnls_reaches_the_exact_nonnegative_least_squares_minimum():
     np.testing.assert_allclose(np.linalg.norm(rX), nnls(At, -g.ravel())[1], rtol=1e-12)
 
 
+def test_benchmark_warm_contact_solve_matches_scipy_nnls():
+    """benchmarks/relax_variants.py's cheap Hessian products use their own contact kernels: the
+    touching set (_contact_face) must be the pairs within the gap tolerance (the NumPy columns), and
+    the warm-started Gauss-Seidel (_contact_nnls_from), swept from zero to convergence, must reach
+    scipy's exact NNLS residual vector; from that solution, further sweeps leave it where it is
+    (a fixed point, so that the warm map at z is the converged residual)."""
+    import sys
+    from pathlib import Path
+
+    from scipy.optimize import nnls
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import relax_variants as rv
+
+    L = 10.0
+    X, R = _hexagonal_patch(L)
+    cc = pairs_within(X, L, 2 * R.max() + 0.1)
+    A = _contact_columns(X, R, L, 1e-3)
+    act = np.zeros(len(cc), np.uint8)
+    rv._contact_face(X, R, cc, L, 1e-3, act)
+    assert int(act.sum()) == A.shape[1]
+    gaps = [(np.hypot(*minimal_image(X[i] - X[j], L)) - R[i] - R[j]) / (R[i] + R[j]) for i, j in cc]
+    np.testing.assert_array_equal(act, (np.array(gaps) <= 1e-3).astype(np.uint8))
+    rng = np.random.default_rng(3)
+    for g in (rng.normal(0, 1, X.shape), -minimal_image(X - X[9], L)):
+        lam_ref, _ = nnls(A, -g.ravel(), maxiter=10000)
+        lam = np.zeros(len(cc))
+        rX = np.empty_like(g)
+        rv._contact_nnls_from(X, cc, L, g, act, lam, 100000, rX)
+        gnorm = float(np.linalg.norm(g))
+        np.testing.assert_allclose(rX.ravel(), g.ravel() + A @ lam_ref, rtol=0, atol=1e-9 * gnorm)
+        assert np.all(lam >= 0.0)
+        again = np.empty_like(g)
+        rv._contact_nnls_from(X, cc, L, g, act, lam.copy(), 5, again)
+        np.testing.assert_allclose(again, rX, rtol=0, atol=1e-12 * gnorm)
+
+
 def test_links_blocks_are_the_inverse_diagonal_blocks_of_J_M_JT():
     """The block-Jacobi preconditioner of the link CG, P_c = ((J M J^T)_cc)^-1, against the 2 x 2
     diagonal blocks of the dense J M J^T (links_jacobian_reference), for random links and metrics. A
