@@ -390,18 +390,20 @@ def test_contact_nnls_reaches_the_exact_nonnegative_least_squares_minimum():
     np.testing.assert_allclose(np.linalg.norm(rX), nnls(At, -g.ravel())[1], rtol=1e-12)
 
 
-def test_benchmark_warm_contact_solve_matches_scipy_nnls():
+def test_benchmark_warm_contact_solve_matches_scipy_nnls(monkeypatch):
     """benchmarks/relax_variants.py's cheap Hessian products use their own contact kernels: the
     touching set (_contact_face) must be the pairs within the gap tolerance (the NumPy columns), and
     the warm-started Gauss-Seidel (_contact_nnls_from), swept from zero to convergence, must reach
     scipy's exact NNLS residual vector; from that solution, further sweeps leave it where it is
     (a fixed point, so that the warm map at z is the converged residual)."""
-    import sys
+    import os
     from pathlib import Path
 
     from scipy.optimize import nnls
 
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    # the benchmark scripts set NUMBA_NUM_THREADS=1 when unset; keep that out of the later tests' processes
+    monkeypatch.setenv("NUMBA_NUM_THREADS", os.environ.get("NUMBA_NUM_THREADS", "1"))
     import relax_variants as rv
 
     L = 10.0
