@@ -2,7 +2,8 @@
 time goes").
 
     python benchmarks/relax_variants.py RUN.h5 --snapshot 42 --steps 40 [--variant h0:C,A] [--variant smooth:D]
-        [--variant newton:K,ETA[,lbfgs][,fixed][,cheapS]]
+        [--variant newton:K,ETA[,lbfgs][,fixed][,cheapS]] [--variant plateau:K,EPS,RHO] [--variant tight:RHO]
+        [--reference VARIANT]
 
 Continues a reconstruction from one of its snapshots for ``--steps`` steps of the protocol's own loop
 (``protocols._run_phase``) and at every step replays the step's relax from the same warm start (a
@@ -24,12 +25,16 @@ copy of its input and of the neighbour lists with their memory), one replay per 
   (:class:`CheapProducts`: the projector of z, the contacts' touching set and multipliers of z, S
   warm Gauss-Seidel sweeps instead of the 50-sweep contact solve). The line search, the
   projections and the stopping test are the loop's.
+* ``plateau:K,EPS,RHO``: the default, with one more exit (:class:`Plateau`): stop when the exact W
+  changed by at most EPS (relative) over the last K iterations and the residual is at most RHO.
+* ``tight:RHO``: the default with solver_residual_rtol = RHO and up to 5000 iterations (a reference).
 
 The protocol's own relax, which drives the trajectory, is the unpatched default. Prints per
 variant: total and median iterations, steps ending above solver_residual_rtol, CPU seconds (process
 time of this single-threaded process, so that other jobs beside it do not enter), and the median and
-largest energy difference (W_delta of the run's own smoothing) from the default's result, and for
-each Newton variant its Hessian products, CG exits at negative curvature and L-BFGS fallbacks.
+largest energy difference (W_delta of the run's own smoothing, and the exact W) from the default's
+result (or ``--reference``'s), for each Newton variant its Hessian products, CG exits at negative
+curvature and L-BFGS fallbacks, and for each plateau variant the relaxes its test ended.
 """
 
 from __future__ import annotations
@@ -63,6 +68,31 @@ PATCH = (
 
 
 NEWTON_PATCH = (("d = hist.direction(r, gamma, Mw)", "d = NEWTON_DIRECTION(c, r, gamma, Mw, hist)"),)
+PLATEAU_PATCH = (("        if rho <= p.solver_residual_rtol:\n",
+                  "        if rho <= p.solver_residual_rtol or PLATEAU(c, rho):\n"),)
+
+
+class Plateau:
+    """An energy-plateau exit for the patched loop (``--variant plateau:K,EPS,RHO``): the relax also
+    stops when its exact W changed by at most EPS (relative) over the last K iterations while the
+    residual is at most RHO. Counts the relaxes it ended."""
+
+    def __init__(self, k: int, eps: float, rho_max: float):
+        self.k, self.eps, self.rho_max = int(k), float(eps), float(rho_max)
+        self.exits = 0
+        self.history: list[float] = []
+
+    def __call__(self, c, rho) -> bool:
+        if c.iterations == 1:
+            self.history = []
+        self.history.append(c.E_exact)
+        if len(self.history) <= self.k or rho > self.rho_max:
+            return False
+        old = self.history[-1 - self.k]
+        if abs(old - c.E_exact) <= self.eps * abs(c.E_exact):
+            self.exits += 1
+            return True
+        return False
 
 
 def _patched_loop(patches=PATCH, **names):
@@ -255,6 +285,8 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=40)
     ap.add_argument("--variant", action="append", default=[], metavar="KIND:VALUE")
     ap.add_argument("--seed", type=int, default=101, help="seed of the continuation's random stream")
+    ap.add_argument("--reference", default="default", metavar="VARIANT",
+                    help="the variant the energy differences are taken from (default: the default minimiser)")
     a = ap.parse_args(argv)
     variants = {}
     for v in a.variant or ["h0:0.25,1", "h0:4,1", "h0:1,0.25", "h0:1,4"]:
@@ -263,12 +295,17 @@ def main(argv=None) -> int:
             variants[v] = (kind, tuple(float(x) for x in value.split(",")))
         elif kind == "smooth":
             variants[v] = (kind, float(value))
+        elif kind == "tight":
+            variants[v] = (kind, float(value))
+        elif kind == "plateau":
+            k_, eps_, rho_ = value.split(",")
+            variants[v] = (kind, Plateau(int(k_), float(eps_), float(rho_)))
         elif kind == "newton":
             k_, eta_, *flags = value.split(",")
             cheap = next((CheapProducts(int(f[5:])) for f in flags if f.startswith("cheap")), None)
             variants[v] = (kind, Newton(int(k_), float(eta_), "lbfgs" in flags, "fixed" in flags, cheap))
         else:
-            ap.error(f"--variant {v}: expected h0:C,A, smooth:D or newton:K,ETA")
+            ap.error(f"--variant {v}: expected h0:C,A, smooth:D, newton:K,ETA, plateau:K,EPS,RHO or tight:RHO")
     run = io.read_run(a.run)
     params = run.params
     tissue = run.snapshots[a.snapshot].copy()
@@ -276,12 +313,18 @@ def main(argv=None) -> int:
     patched = _patched_loop()
     newton_loops = {name: _patched_loop(NEWTON_PATCH, NEWTON_DIRECTION=value)["_loop_lbfgs"]
                     for name, (kind, value) in variants.items() if kind == "newton"}
+    newton_loops.update({name: _patched_loop(PLATEAU_PATCH, PLATEAU=value)["_loop_lbfgs"]
+                         for name, (kind, value) in variants.items() if kind == "plateau"})
     default_loop = minimiser._loop_lbfgs
     real_relax = mechanics.relax
     rows = []
 
     def replay(kind, value, t, p, nl):
-        if kind == "newton":
+        if kind == "tight":
+            out, info = real_relax(t.copy(), p.replace(solver_residual_rtol=value, solver_max_iter=5000),
+                                   copy.deepcopy(nl))
+            return out, info.iterations, info.residual
+        if kind in ("newton", "plateau"):
             minimiser._loop_lbfgs = newton_loops[next(k for k, v in variants.items() if v[1] is value)]
             try:
                 out, info = real_relax(t.copy(), p, copy.deepcopy(nl))
@@ -310,11 +353,13 @@ def main(argv=None) -> int:
                 t0 = time.process_time()
                 out, its, rho = replay(kind, value, t, p, nl)
                 row.update({f"it {name}": its, f"rho {name}": rho, f"s {name}": time.process_time() - t0,
-                            f"E {name}": mechanics.energy(out, p, smoothing=p.solver_kink_smoothing)})
+                            f"E {name}": mechanics.energy(out, p, smoothing=p.solver_kink_smoothing),
+                            f"W {name}": mechanics.energy(out, p)})
         t0 = time.process_time()
         out, info = real_relax(t, p, nl)
         row.update({"it default": info.iterations, "rho default": info.residual, "s default": time.process_time() - t0,
-                    "E default": mechanics.energy(out, p, smoothing=p.solver_kink_smoothing)})
+                    "E default": mechanics.energy(out, p, smoothing=p.solver_kink_smoothing),
+                    "W default": mechanics.energy(out, p)})
         rows.append(row)
         return out, info
 
@@ -329,12 +374,19 @@ def main(argv=None) -> int:
     df = pd.DataFrame(rows[1:])  # the first step has no warm start to replay
     keys = ["default", *variants]
     rtol = params.solver_residual_rtol
-    diff = {k: 100 * (df[f"E {k}"] / df["E default"] - 1) for k in keys}
+    if a.reference not in keys:
+        ap.error(f"--reference {a.reference}: not one of {keys}")
+    diff = {k: 100 * (df[f"E {k}"] / df[f"E {a.reference}"] - 1) for k in keys}
+    wdiff = {k: 100 * (df[f"W {k}"] / df[f"W {a.reference}"] - 1) for k in keys}
     print(pd.DataFrame({k: [df[f"it {k}"].sum(), df[f"it {k}"].median(), int((df[f"rho {k}"] > rtol).sum()),
-                            df[f"s {k}"].sum(), np.median(diff[k]), np.max(np.abs(diff[k]))] for k in keys},
+                            df[f"s {k}"].sum(), np.median(diff[k]), np.max(np.abs(diff[k])), np.median(wdiff[k]),
+                            np.max(np.abs(wdiff[k]))] for k in keys},
                        index=["total iterations", "median iterations", f"steps above rho {rtol:g}", "CPU seconds",
-                              "median energy diff. %", "largest |energy diff.| %"]).round(3).to_string())
+                              "median energy diff. %", "largest |energy diff.| %", "median exact-W diff. %",
+                              "largest |exact-W diff.| %"]).round(4).to_string())
     for name, (kind, value) in variants.items():
+        if kind == "plateau":
+            print(f"{name}: {value.exits} relaxes ended by the plateau test")
         if kind == "newton":
             print(f"{name}: {value.products} Hessian products, {value.negative} CG exits at negative curvature, "
                   f"{value.fallbacks} L-BFGS fallbacks")
