@@ -4,9 +4,13 @@
         --candidate NAME:solver_kink_smoothing=0.1,solver_residual_rtol=0.01 [--candidate ...] \
         [--tight-every 100] [--t-reconstruction 80] [-o out.csv]
 
+A candidate may also hold ``plateau=K/EPS/RHO``: the minimiser with relax_variants.py's energy-plateau
+exit (stop also when the exact W changed by at most EPS over the last K iterations at a residual of
+at most RHO), a patched loop rather than an option.
+
 For every injured file (one per tissue, say) and every candidate (a set of solver overrides; the
 first candidate is the reference), runs the reconstruction (the protocol's own loop, seed 1) and
-records its wall time, the relax iterations and residuals of every step, and, at every
+records its wall and CPU time, the relax iterations and residuals of every step, and, at every
 ``--tight-every``-th step, the exact energy W of the step's result against a tight relax of the same
 input (residual <= 1e-4 at the reference's kink smoothing, up to 5000 iterations): the lag that the
 stopping rule leaves. The minimiser's options are outside the random streams' key, so the candidates
@@ -40,7 +44,18 @@ def _parse_candidate(text: str) -> tuple[str, dict]:
     return name, over
 
 
+def _plateau_loop(spec: str):
+    """minimiser._loop_lbfgs with relax_variants.py's energy-plateau exit (``K/EPS/RHO``)."""
+    import relax_variants  # benchmarks/, the script's folder
+
+    k, eps, rho = spec.split("/")
+    exit_test = relax_variants.Plateau(int(k), float(eps), float(rho))
+    return relax_variants._patched_loop(relax_variants.PLATEAU_PATCH, PLATEAU=exit_test)["_loop_lbfgs"], exit_test
+
+
 def run_one(path: str, over: dict, args, tight_params: Params | None):
+    over = dict(over)
+    plateau = over.pop("plateau", None)
     pre, params0 = io.read_snapshot(path, 0)
     injured, _ = io.read_snapshot(path, -1)
     params = Params.from_dict({**params0.to_dict(), "nu_f": args.nu_f, "P_f": args.P_f, "nu_D": args.nu_D,
@@ -48,8 +63,9 @@ def run_one(path: str, over: dict, args, tight_params: Params | None):
                                "snapshot_times": (), **over})
     tight = (tight_params or params).replace(
         nu_f=args.nu_f, P_f=args.P_f, nu_D=args.nu_D, solver_residual_rtol=1e-4, solver_max_iter=5000)
-    lags, steps, relax_s, tight_s = [], [0], [0.0], [0.0]
+    lags, steps, relax_s, tight_s, tight_cpu, steps_iterations = [], [0], [0.0], [0.0], [0.0], [0]
     real = mechanics.relax
+    default_loop = minimiser._loop_lbfgs
 
     def relax(t, p, nl=None):
         t0 = time.perf_counter()
@@ -57,24 +73,38 @@ def run_one(path: str, over: dict, args, tight_params: Params | None):
         t1 = time.perf_counter()
         relax_s[0] += t1 - t0
         steps[0] += 1
+        steps_iterations[0] += info.iterations
         if args.tight_every and steps[0] % args.tight_every == 0:
-            _, ti = minimiser.relax(t, tight, None)
+            c1 = time.process_time()
+            patched, minimiser._loop_lbfgs = minimiser._loop_lbfgs, default_loop  # the reference: the default loop
+            try:
+                _, ti = minimiser.relax(t, tight, None)
+            finally:
+                minimiser._loop_lbfgs = patched
             lags.append((info.energy - ti.energy) / abs(ti.energy))
             tight_s[0] += time.perf_counter() - t1
+            tight_cpu[0] += time.process_time() - c1
         return out, info
 
+    exit_test = None
     mechanics.relax = relax
     try:
-        t0 = time.perf_counter()
+        if plateau:
+            minimiser._loop_lbfgs, exit_test = _plateau_loop(plateau)
+        t0, c0 = time.perf_counter(), time.process_time()
         run = protocols.reconstruct(pre, injured, params, seed=1)
         wall = time.perf_counter() - t0 - tight_s[0]  # the run's own time, without the tight relaxes
+        cpu = time.process_time() - c0 - tight_cpu[0]  # CPU time, without the tight relaxes
     finally:
         mechanics.relax = real
+        minimiser._loop_lbfgs = default_loop
     ts = run.timeseries
     it, rho = np.asarray(ts["relax_iterations"][1:]), np.asarray(ts["relax_residual"][1:])
     q = quantifiers.quantify_snapshots(run.snapshots, params)
     last = q[(q["region"] == "wound")].iloc[-1] if "region" in q.columns else q.iloc[-1]
-    return {"wall_s": wall, "relax_s": relax_s[0], "iter_median": float(np.median(it)), "iter_mean": float(np.mean(it)),
+    return {"wall_s": wall, "cpu_s": cpu, "relax_s": relax_s[0], "iterations": int(steps_iterations[0]),
+            "plateau_exits": exit_test.exits if exit_test else 0,
+            "iter_median": float(np.median(it)), "iter_mean": float(np.mean(it)),
             "at_cap": float(np.mean(it >= params.solver_max_iter)), "rho_max": float(np.nanmax(rho)),
             "rho_above_0.01": float(np.mean(rho > 0.01)),
             "lag_median_pct": 100 * float(np.median(lags)) if lags else np.nan,
