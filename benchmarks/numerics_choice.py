@@ -131,7 +131,7 @@ def main(argv=None) -> int:
         for name, over in cands:
             if ref_params is None:
                 _, p0 = io.read_snapshot(path, 0)
-                ref_params = Params.from_dict({**p0.to_dict(), **over})
+                ref_params = Params.from_dict({**p0.to_dict(), **{k: v for k, v in over.items() if k != "plateau"}})
             r = run_one(path, over, a, ref_params)
             r = {"file": path, "candidate": name, **r}
             rows.append(r)
