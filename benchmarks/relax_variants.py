@@ -311,21 +311,20 @@ def main(argv=None) -> int:
     tissue = run.snapshots[a.snapshot].copy()
     print(f"t = {tissue.t:g}: {tissue.n_cells} cells, {tissue.n_fibers} fibres, {tissue.n_links} links")
     patched = _patched_loop()
-    newton_loops = {name: _patched_loop(NEWTON_PATCH, NEWTON_DIRECTION=value)["_loop_lbfgs"]
-                    for name, (kind, value) in variants.items() if kind == "newton"}
-    newton_loops.update({name: _patched_loop(PLATEAU_PATCH, PLATEAU=value)["_loop_lbfgs"]
-                         for name, (kind, value) in variants.items() if kind == "plateau"})
+    patched_loops = {name: _patched_loop(NEWTON_PATCH, NEWTON_DIRECTION=value)["_loop_lbfgs"] if kind == "newton"
+                     else _patched_loop(PLATEAU_PATCH, PLATEAU=value)["_loop_lbfgs"]
+                     for name, (kind, value) in variants.items() if kind in ("newton", "plateau")}
     default_loop = minimiser._loop_lbfgs
     real_relax = mechanics.relax
     rows = []
 
-    def replay(kind, value, t, p, nl):
+    def replay(name, kind, value, t, p, nl):
         if kind == "tight":
             out, info = real_relax(t.copy(), p.replace(solver_residual_rtol=value, solver_max_iter=5000),
                                    copy.deepcopy(nl))
             return out, info.iterations, info.residual
         if kind in ("newton", "plateau"):
-            minimiser._loop_lbfgs = newton_loops[next(k for k, v in variants.items() if v[1] is value)]
+            minimiser._loop_lbfgs = patched_loops[name]
             try:
                 out, info = real_relax(t.copy(), p, copy.deepcopy(nl))
             finally:
@@ -351,7 +350,7 @@ def main(argv=None) -> int:
         if nl is not None:
             for name, (kind, value) in variants.items():
                 t0 = time.process_time()
-                out, its, rho = replay(kind, value, t, p, nl)
+                out, its, rho = replay(name, kind, value, t, p, nl)
                 row.update({f"it {name}": its, f"rho {name}": rho, f"s {name}": time.process_time() - t0,
                             f"E {name}": mechanics.energy(out, p, smoothing=p.solver_kink_smoothing),
                             f"W {name}": mechanics.energy(out, p)})
