@@ -6,7 +6,8 @@
 
 A candidate may also hold ``plateau=K/EPS/RHO``: the minimiser with relax_variants.py's energy-plateau
 exit (stop also when the exact W changed by at most EPS over the last K iterations at a residual of
-at most RHO), a patched loop rather than an option.
+at most RHO), or ``newton=K/ETA``: with relax_variants.py's truncated-Newton direction (at most K
+Hessian products, CG to ETA); patched loops rather than options.
 
 For every injured file (one per tissue, say) and every candidate (a set of solver overrides; the
 first candidate is the reference), runs the reconstruction (the protocol's own loop, seed 1) and
@@ -44,18 +45,23 @@ def _parse_candidate(text: str) -> tuple[str, dict]:
     return name, over
 
 
-def _plateau_loop(spec: str):
-    """minimiser._loop_lbfgs with relax_variants.py's energy-plateau exit (``K/EPS/RHO``)."""
+def _patched(key: str, spec: str):
+    """minimiser._loop_lbfgs with relax_variants.py's energy-plateau exit (``plateau``, ``K/EPS/RHO``) or
+    truncated-Newton direction (``newton``, ``K/ETA``), and the object that counts what it did."""
     import relax_variants  # benchmarks/, the script's folder
 
-    k, eps, rho = spec.split("/")
-    exit_test = relax_variants.Plateau(int(k), float(eps), float(rho))
-    return relax_variants._patched_loop(relax_variants.PLATEAU_PATCH, PLATEAU=exit_test)["_loop_lbfgs"], exit_test
+    if key == "plateau":
+        k, eps, rho = spec.split("/")
+        obj = relax_variants.Plateau(int(k), float(eps), float(rho))
+        return relax_variants._patched_loop(relax_variants.PLATEAU_PATCH, PLATEAU=obj)["_loop_lbfgs"], obj
+    k, eta = spec.split("/")
+    obj = relax_variants.Newton(int(k), float(eta))
+    return relax_variants._patched_loop(relax_variants.NEWTON_PATCH, NEWTON_DIRECTION=obj)["_loop_lbfgs"], obj
 
 
 def run_one(path: str, over: dict, args, tight_params: Params | None):
     over = dict(over)
-    plateau = over.pop("plateau", None)
+    patch = next(((k, over.pop(k)) for k in ("plateau", "newton") if k in over), None)
     pre, params0 = io.read_snapshot(path, 0)
     injured, _ = io.read_snapshot(path, -1)
     params = Params.from_dict({**params0.to_dict(), "nu_f": args.nu_f, "P_f": args.P_f, "nu_D": args.nu_D,
@@ -86,11 +92,11 @@ def run_one(path: str, over: dict, args, tight_params: Params | None):
             tight_cpu[0] += time.process_time() - c1
         return out, info
 
-    exit_test = None
+    counter = None
     mechanics.relax = relax
     try:
-        if plateau:
-            minimiser._loop_lbfgs, exit_test = _plateau_loop(plateau)
+        if patch:
+            minimiser._loop_lbfgs, counter = _patched(*patch)
         t0, c0 = time.perf_counter(), time.process_time()
         run = protocols.reconstruct(pre, injured, params, seed=1)
         wall = time.perf_counter() - t0 - tight_s[0]  # the run's own time, without the tight relaxes
@@ -103,7 +109,7 @@ def run_one(path: str, over: dict, args, tight_params: Params | None):
     q = quantifiers.quantify_snapshots(run.snapshots, params)
     last = q[(q["region"] == "wound")].iloc[-1] if "region" in q.columns else q.iloc[-1]
     return {"wall_s": wall, "cpu_s": cpu, "relax_s": relax_s[0], "iterations": int(steps_iterations[0]),
-            "plateau_exits": exit_test.exits if exit_test else 0,
+            "plateau_exits": getattr(counter, "exits", 0), "hessian_products": getattr(counter, "products", 0),
             "iter_median": float(np.median(it)), "iter_mean": float(np.mean(it)),
             "at_cap": float(np.mean(it >= params.solver_max_iter)), "rho_max": float(np.nanmax(rho)),
             "rho_above_0.01": float(np.mean(rho > 0.01)),
@@ -131,7 +137,8 @@ def main(argv=None) -> int:
         for name, over in cands:
             if ref_params is None:
                 _, p0 = io.read_snapshot(path, 0)
-                ref_params = Params.from_dict({**p0.to_dict(), **{k: v for k, v in over.items() if k != "plateau"}})
+                solver = {k: v for k, v in over.items() if k not in ("plateau", "newton")}
+                ref_params = Params.from_dict({**p0.to_dict(), **solver})
             r = run_one(path, over, a, ref_params)
             r = {"file": path, "candidate": name, **r}
             rows.append(r)
