@@ -30,6 +30,7 @@ os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 
 import h5py  # noqa: E402
 import numpy as np  # noqa: E402
+from grid_stats import CAP, RHO  # noqa: E402 (benchmarks/, the script's folder: the cap and the tolerance)
 
 from ecmfate import io, mechanics, protocols, rng  # noqa: E402
 from ecmfate.mechanics import minimiser  # noqa: E402
@@ -38,9 +39,6 @@ from ecmfate.mechanics.energy import _eval  # noqa: E402
 from ecmfate.mechanics.neighbour_lists import update_neighbour_lists  # noqa: E402
 from ecmfate.mechanics.tangent import CG_MAX_ITER, CG_RTOL, DIRECT_MAX_LINKS  # noqa: E402
 from ecmfate.params import Params  # noqa: E402
-
-CAP = Params().solver_max_iter
-RHO = Params().solver_residual_rtol
 
 
 def capped_table(root: Path, nu_death: str, window: tuple[float, float]) -> None:
