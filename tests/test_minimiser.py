@@ -396,14 +396,16 @@ def test_benchmark_warm_contact_solve_matches_scipy_nnls(monkeypatch):
     the warm-started Gauss-Seidel (_contact_nnls_from), swept from zero to convergence, must reach
     scipy's exact NNLS residual vector; from that solution, further sweeps leave it where it is
     (a fixed point, so that the warm map at z is the converged residual)."""
-    import os
     from pathlib import Path
 
+    import numba
     from scipy.optimize import nnls
 
     monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "benchmarks"))
-    # the benchmark scripts set NUMBA_NUM_THREADS=1 when unset; keep that out of the later tests' processes
-    monkeypatch.setenv("NUMBA_NUM_THREADS", os.environ.get("NUMBA_NUM_THREADS", "1"))
+    # The benchmark scripts set NUMBA_NUM_THREADS=1 when it is unset. Pin it to the value numba already
+    # runs with: on a cold cache numba re-reads the environment at every compile and refuses a changed
+    # thread count once its pool is up (an earlier test launches it); monkeypatch restores it afterwards.
+    monkeypatch.setenv("NUMBA_NUM_THREADS", str(numba.config.NUMBA_NUM_THREADS))
     import relax_variants as rv
 
     L = 10.0
