@@ -28,11 +28,16 @@ figures: venv
 	$(BIN)/snakemake --cores $(CORES) $(SMK_CONFIG)
 	$(BIN)/snakemake --cores $(CORES) $(SMK_CONFIG) --report results/report.html
 
+# the tests run on TEST_WORKERS processes (pytest-xdist): the smoke workflow's tests on one, the rest
+# beside them, each test module on one worker (tests/conftest.py); TEST_WORKERS=0 runs them in this process
+TEST_WORKERS ?= 2
+PYTEST = $(BIN)/python -m pytest -q $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadgroup)
+
 test: venv
-	$(BIN)/python -m pytest -q
+	$(PYTEST)
 
 test-fast: venv
-	$(BIN)/python -m pytest -q -m "not slow"
+	$(PYTEST) -m "not slow"
 
 # End-to-end: the smoke workflow on a private single-node Slurm through profiles/slurm, compared
 # with a local run (root on Debian 12; installs slurm-wlm/munge if missing; docs/cluster.md).

@@ -18,6 +18,7 @@ dependencies:
   - pygments
   - imageio-ffmpeg
   - pytest
+  - pytest-xdist
   - pip
   - pip:
       - -e .

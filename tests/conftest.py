@@ -55,13 +55,32 @@ def pytest_configure(config):
 
 
 def pytest_collection_modifyitems(config, items):
-    """Deselect (not skip) the ``paper`` tests unless a -m expression is given."""
-    if config.getoption("markexpr", ""):
-        return
-    keep = [item for item in items if item.get_closest_marker("paper") is None]
-    if len(keep) != len(items):
-        config.hook.pytest_deselected(items=[item for item in items if item.get_closest_marker("paper")])
-        items[:] = keep
+    """Deselect (not skip) the ``paper`` tests unless a -m expression is given; under
+    ``pytest -n N --dist loadgroup`` (``make test``), group the tests for the workers."""
+    if not config.getoption("markexpr", ""):
+        keep = [item for item in items if item.get_closest_marker("paper") is None]
+        if len(keep) != len(items):
+            config.hook.pytest_deselected(items=[item for item in items if item.get_closest_marker("paper")])
+            items[:] = keep
+    if getattr(config.option, "loadgroup", False):  # set on the workers of `--dist loadgroup` (xdist.remote)
+        _group_for_workers(items)
+
+
+#: the xdist group of every test that uses the session's smoke workflow run (workflow_helpers.smoke_run)
+SMOKE_GROUP = "smoke_run"
+
+
+def _group_for_workers(items) -> None:
+    """One worker group per test module, so that a module-scoped fixture is built once, and one group
+    for every test that needs the smoke workflow run (a session fixture: it would otherwise run once per
+    worker), sent first: it is the longest chain (the workflow, the kill drill, the --cores 1 rerun), and
+    the other worker takes the rest of the suite beside it."""
+    smoke = set()
+    for item in items:
+        if "smoke_run" in item.fixturenames:
+            smoke.add(item.nodeid)
+        item.add_marker(pytest.mark.xdist_group(SMOKE_GROUP if item.nodeid in smoke else item.path.name))
+    items.sort(key=lambda item: item.nodeid not in smoke)  # stable: the smoke group first, then as collected
 
 
 def _make_read_only(folder) -> str | None:
