@@ -28,10 +28,11 @@ figures: venv
 	$(BIN)/snakemake --cores $(CORES) $(SMK_CONFIG)
 	$(BIN)/snakemake --cores $(CORES) $(SMK_CONFIG) --report results/report.html
 
-# the tests run on TEST_WORKERS processes (pytest-xdist): the smoke workflow's tests on one, the rest
-# beside them, each test module on one worker (tests/conftest.py); TEST_WORKERS=0 runs them in this process
+# the tests run on TEST_WORKERS processes (pytest-xdist): the smoke workflow's tests first on one, the rest
+# beside them, each test module on one worker (tests/conftest.py; --no-loadscope-reorder keeps that order
+# instead of sending the modules with the most tests first); TEST_WORKERS=0 runs them in this process
 TEST_WORKERS ?= 2
-PYTEST = $(BIN)/python -m pytest -q $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadgroup)
+PYTEST = $(BIN)/python -m pytest -q $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadgroup --no-loadscope-reorder)
 
 test: venv
 	$(PYTEST)

@@ -18,7 +18,7 @@ dependencies:
   - pygments
   - imageio-ffmpeg
   - pytest
-  - pytest-xdist
+  - pytest-xdist>=3.8
   - pip
   - pip:
       - -e .
