@@ -17,8 +17,8 @@ rule claims:
     input:
         table=UPSILON_TABLE,
         script="workflow/scripts/claims.py",
-        module=str(Path(workflow.basedir) / "src" / "ecmfate" / "claims.py"),
-        outcomes=str(Path(workflow.basedir) / "src" / "ecmfate" / "outcomes.py"),
+        module=package_file("claims.py"),
+        outcomes=package_file("outcomes.py"),
     output:
         csv=report(CLAIMS_TABLE, caption="../report/claims.rst", category="Claims of the paper"),
         md="results/tables/claims.md",

@@ -1,6 +1,7 @@
 # Helpers shared by all rules: config validation, the grid, canonical wildcard values
 # and the path patterns of every output. No model logic here: rules call the ecmfate package.
 import itertools
+import os
 import re
 import shlex
 import sys
@@ -147,10 +148,17 @@ def manifest(runs):
     return out
 
 
+def package_file(*parts):
+    """A source file of the package (``src/ecmfate/PARTS``) as a rule's input, relative to the working
+    directory: a clone that is moved or copied with its results keeps its figures up to date (an
+    absolute path would be recorded as another set of input files, and every figure would rerun)."""
+    return os.path.relpath(Path(workflow.basedir, "src", "ecmfate", *parts))
+
+
 def plot_module(name):
     """Source file of a plotting module: a figure rule lists it as input, so editing it reruns
     only the figures drawn by it."""
-    return str(Path(workflow.basedir) / "src" / "ecmfate" / "plotting" / f"{name}.py")
+    return package_file("plotting", f"{name}.py")
 
 
 # ----------------------------------------------------------------------------- figures

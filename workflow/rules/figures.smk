@@ -76,7 +76,7 @@ rule fig_phase_upsilon:
         table=UPSILON_TABLE,
         script="workflow/scripts/fig_phase_upsilon.py",
         module=plot_module("upsilon"),
-        outcomes=str(Path(workflow.basedir) / "src" / "ecmfate" / "outcomes.py"),
+        outcomes=package_file("outcomes.py"),
     output:
         pdf="results/figures/phase_upsilon.pdf",
         png=report("results/figures/phase_upsilon.png", caption="../report/phase_upsilon.rst",
