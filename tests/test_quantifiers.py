@@ -481,18 +481,15 @@ def _reference_quantify(T, p, region):
     nc = sum(sum(inr[i] for i in members[c]) / len(members[c]) for c in big)
     half, a = 0.5 * p.L_f, math.sqrt(0.25 * p.L_f**2 + (p.tau_f * p.L_f) ** 2)
     fadj = [[] for _ in range(m)]
-    for k in range(m):
-        for q in range(m):
-            if k == q:
-                continue
-            d = Yw[k] - Yw[q]
-            d -= L * np.round(d / L)
-            wq = np.array([math.cos(T.theta[q]), math.sin(T.theta[q])])
-            wk = np.array([math.cos(T.theta[k]), math.sin(T.theta[k])])
-            dkq = np.hypot(*(d - half * wq)) + np.hypot(*(d + half * wq)) - 2 * a
-            dqk = np.hypot(*(-d - half * wk)) + np.hypot(*(-d + half * wk)) - 2 * a
-            if min(dkq, dqk) <= 0 and abs(math.sin(T.theta[k] - T.theta[q])) < math.sin(math.pi / 4):
-                fadj[k].append(q)
+    w = np.array([[math.cos(t), math.sin(t)] for t in T.theta])
+    for k in range(m):  # fibre k against every fibre q at once (all pairs: no neighbour list)
+        d = Yw[k] - Yw
+        d -= L * np.round(d / L)
+        dkq = np.hypot(*(d - half * w).T) + np.hypot(*(d + half * w).T) - 2 * a
+        dqk = np.hypot(*(-d - half * w[k]).T) + np.hypot(*(-d + half * w[k]).T) - 2 * a
+        near = (np.minimum(dkq, dqk) <= 0) & (np.abs(np.sin(T.theta[k] - T.theta)) < math.sin(math.pi / 4))
+        near[k] = False
+        fadj[k] = np.flatnonzero(near).tolist()
     flab, _ = comps(fadj, m)
     finr = [abs(y[0]) <= XM / 2 or region == "domain" for y in Yw]
     tot = 0.0
