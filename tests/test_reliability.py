@@ -4,8 +4,8 @@ numerical health, bad files, unwritable outputs.
 Fast drills (configs, files, numerics, disk) run ecmfate on a small tissue (side 12) in a few
 seconds each. The slow ones reuse the session's uninterrupted smoke run (``smoke_run``, shared
 with test_workflow.py through tests/workflow_helpers.py) as the reference, and add a copy of it
-with one tissue's chain and the tables, figures and videos removed, whose rebuild is killed three
-times and resumed, and a ``--cores 1`` run of one tissue's reconstructions.
+with one tissue's chain and the tables removed, whose rebuild (with the figures drawn from them) is
+killed three times and resumed, and a ``--cores 1`` run of one tissue's reconstructions.
 """
 
 import json
@@ -32,10 +32,10 @@ from workflow_helpers import (  # noqa: E402
     SMOKE,
     SNAKEMAKE,
     clean_copy,
-    copy_numba_cache,
     env,
     expected_outputs,
     planned_outputs,
+    share_environment,
     snakemake,
     snakemake_exe,
 )
@@ -169,6 +169,16 @@ BAD_CONFIGS = [
 ]
 
 
+#: the bad configs that also go through the workflow itself (``snakemake -n``): one of each top-level
+#: section, and the one whose message points into config/config.yaml (where the merge of the files
+#: matters). The Snakefile calls the same check as ``ecmfate check-config`` (workflow/rules/common.smk),
+#: so every case of BAD_CONFIGS goes through check-config and these through both; the workflow's line
+#: must be check-config's. A Snakemake dry run costs about 5 s, check-config in this process milliseconds.
+WORKFLOW_CASES = ("seeds_not_a_list", "unknown_top_level_key", "model_cross_field", "grid_number_as_text",
+                  "tissue_missing_key", "figure_row_outside_grid", "figure_tissue_dropped_from_grid",
+                  "region_unknown")
+
+
 def _dry_run(work: Path, files):
     shutil.rmtree(work / "results", ignore_errors=True)
     proc = subprocess.run([SNAKEMAKE, "-n", "--cores", "1", "--configfile", *files], cwd=work, env=env(),
@@ -176,47 +186,76 @@ def _dry_run(work: Path, files):
     return proc.returncode, proc.stdout + proc.stderr, (work / "results").exists()
 
 
+def _check_config_here(work: Path, files) -> tuple[int, str]:
+    """``ecmfate check-config FILES`` in this process, run from ``work``: (exit status, stderr)."""
+    import contextlib
+    import io as text_io
+
+    err = text_io.StringIO()
+    with contextlib.chdir(work), contextlib.redirect_stderr(err), contextlib.redirect_stdout(text_io.StringIO()):
+        rc = main(["check-config", *map(str, files)])
+    return rc, err.getvalue()
+
+
 @pytest.fixture(scope="module")
 def config_drills(tmp_path_factory):
-    """Every BAD_CONFIGS case, and a valid control, as dry runs in two clean copies (two at a time)."""
+    """Every BAD_CONFIGS case, and a valid control, through ``ecmfate check-config`` (in this process);
+    the WORKFLOW_CASES and the control also as dry runs of the workflow, in two clean copies (two at a
+    time). {name: {"check": (rc, stderr), "workflow": (rc, output, results/ made)}}."""
     base = tmp_path_factory.mktemp("configs")
     copies = [clean_copy(base / f"w{i}") for i in range(2)]
-
-    def one(i_case):
-        i, (name, text, _, _) = i_case
+    cases = BAD_CONFIGS + [("control_smoke", (ROOT / "config/smoke.yaml").read_text(), "", "")]
+    out = {}
+    for i, (name, text, _, _) in enumerate(cases):
         work = copies[i % 2]
         extra = work / name / "extra.yaml"
         extra.parent.mkdir()
         extra.write_text(text)
-        # run from a sub-folder name so that the message's file name can be checked: extra.yaml
+        # from a sub-folder, so that the message's file name can be checked: extra.yaml
         rel = extra.relative_to(work).as_posix()
-        rc, out, results = _dry_run(work, ["config/config.yaml", rel])
-        return name, (rc, out.replace(rel, "extra.yaml"), results)
+        rc, err = _check_config_here(work, ["config/config.yaml", rel])
+        out[name] = {"check": (rc, err.replace(rel, "extra.yaml")), "rel": rel, "work": work}
 
-    cases = list(enumerate(BAD_CONFIGS + [("control_smoke", (ROOT / "config/smoke.yaml").read_text(), "", "")]))
+    def workflow(name):
+        rc, text, results = _dry_run(out[name]["work"], ["config/config.yaml", out[name]["rel"]])
+        return name, (rc, text.replace(out[name]["rel"], "extra.yaml"), results)
+
     t0 = time.monotonic()
     with ThreadPoolExecutor(2) as pool:
-        out = dict(pool.map(one, cases))
+        for name, result in pool.map(workflow, [*WORKFLOW_CASES, "control_smoke"]):
+            out[name]["workflow"] = result
     out["_seconds"] = time.monotonic() - t0
     return out
 
 
 @pytest.mark.parametrize("name, text, message, where", BAD_CONFIGS, ids=[c[0] for c in BAD_CONFIGS])
 def test_bad_config_refused_with_one_message(config_drills, name, text, message, where):
-    rc, out, results = config_drills[name]
+    rc, err = config_drills[name]["check"]
+    line = one_line_error(rc, err, code=2)
+    assert line.startswith("ecmfate check-config: error: "), line
+    assert message in line, line
+    assert f"[{where}" in line, line
+
+
+@pytest.mark.parametrize("name", WORKFLOW_CASES)
+def test_the_workflow_refuses_a_bad_config_before_any_job_with_check_configs_message(config_drills, name):
+    rc, out, results = config_drills[name]["workflow"]
     assert rc == 2, (rc, out)  # the exit status of `ecmfate check-config` for the same problem
     assert not results, "results/ was created"
     assert "Traceback" not in out, out
     lines = [line for line in out.splitlines() if "ecmfate: invalid config:" in line]
     assert len(lines) == 1, out
-    assert message in lines[0], lines[0]
-    assert f"[{where}" in lines[0], lines[0]
+    checked = config_drills[name]["check"][1].strip().removeprefix("ecmfate check-config: error: ")
+    assert lines[0].removeprefix("ecmfate: invalid config: ") == checked, (lines[0], checked)
     assert not any(line.startswith(("rule ", "localrule ", "Job stats")) for line in out.splitlines()), out
 
 
 def test_bad_config_table_is_large_and_control_passes(config_drills):
     assert len(BAD_CONFIGS) >= 25
-    rc, out, _ = config_drills["control_smoke"]
+    assert set(WORKFLOW_CASES) <= {c[0] for c in BAD_CONFIGS}
+    rc, err = config_drills["control_smoke"]["check"]
+    assert rc == 0 and err == "", err
+    rc, out, _ = config_drills["control_smoke"]["workflow"]
     assert rc == 0 and "invalid config" not in out, out
 
 
@@ -851,9 +890,12 @@ def _marked_incomplete(work: Path) -> set[str]:
     return out
 
 
-def _run_and_kill(work: Path, stage: str, delay: float) -> dict:
+def _run_and_kill(work: Path, stage: str, delay: float, stale: frozenset = frozenset(),
+                  t_seeded: float = 0.0) -> dict:
     """Start the smoke workflow, kill -9 its whole process group once a job of ``stage`` has run
-    for ``delay`` seconds, and take stock."""
+    for ``delay`` seconds, and take stock. A file of ``stale`` (planned when the drill began) not
+    written since ``t_seeded`` is an old figure waiting to be redrawn from redone inputs: not complete
+    (Snakemake's --summary calls it "ok")."""
     rec = {"stage": stage}
     if (work / ".snakemake/locks").is_dir() and any((work / ".snakemake/locks").iterdir()):
         rec["locked"] = snakemake(work, "-n", "--cores", "1", *SMOKE, check=False).returncode != 0
@@ -890,27 +932,32 @@ def _run_and_kill(work: Path, stage: str, delay: float) -> dict:
     status = _status(work)
     rec["marked_incomplete"] = _marked_incomplete(work)
     rec["complete"] = {f for f, s in status.items()
-                       if s == "ok" and (work / f).is_file() and f not in rec["marked_incomplete"]}
+                       if s == "ok" and (work / f).is_file() and f not in rec["marked_incomplete"]
+                       and not (f in stale and (work / f).stat().st_mtime < t_seeded)}
     rec["planned"] = planned_outputs(work, *SMOKE)
     rec["stat"] = {f: ((work / f).stat().st_mtime_ns, (work / f).stat().st_size) for f in rec["complete"]}
     return rec
 
 
 #: what the kill drill removes from a copy of the finished smoke run and has the workflow redo: one
-#: tissue's whole chain (homeostasis, injury, reconstructions, quantifiers) and everything made from the
-#: whole grid (tables, figures, videos); the other tissues' simulations stay, as a resumed study finds them
+#: tissue's whole chain (homeostasis, injury, reconstructions, quantifiers) and the tables made from the
+#: whole grid; Snakemake itself redoes the figures and videos drawn from them (their inputs are newer), and
+#: keeps the others and the other tissues' simulations, as a resumed study finds them
 KILL_DRILL_REDO = tuple(f"results/{stage}/regular" for stage in ("homeostasis", "injured", "reconstruction",
-                                                                "quantifiers")) + \
-    ("results/tables", "results/figures", "results/videos")
+                                                                "quantifiers")) + ("results/tables",)
+#: figures and videos of the smoke run drawn from neither the regular tissue nor the tables: the drill keeps them
+KILL_DRILL_KEEPS = ("results/figures/fig4_dynamic.png", "results/figures/diagnostics/fig4_dynamic_I.png",
+                    "results/figures/figA1_potential.png", "results/figures/figA2_pic.png",
+                    "results/figures/figA3_psi.png")
 
 
 def resumable_copy(ref: Path, dest: Path, redo=KILL_DRILL_REDO) -> Path:
     """A clean copy holding the finished run ``ref`` with the folders ``redo`` (under results/) removed:
     its results, logs, Snakemake's records (.snakemake/metadata) and JIT cache copied with their times,
     and its virtualenv linked, so that the simulations' commands are the ones Snakemake recorded (they
-    name the interpreter; another virtualenv would rerun them all). The figure rules' recorded inputs
-    name the package files by the copy's path and so differ: KILL_DRILL_REDO holds every figure.
-    Snakemake then plans exactly the removed outputs and what is made from them."""
+    name the interpreter; another virtualenv would rerun them all). The figure rules name the package
+    files by paths relative to the working directory, so the copy's figures are up to date where their
+    inputs are. Snakemake then plans exactly the removed outputs and what is made from them."""
     work = clean_copy(dest)
     for name in ("results", "logs", ".snakemake/metadata", ".numba_cache"):
         shutil.copytree(ref / name, work / name, symlinks=True, dirs_exist_ok=True)
@@ -934,8 +981,9 @@ def kill_drill(smoke_run, tmp_path_factory):
     planned_at_start = planned_outputs(work, *SMOKE)
     t0 = time.monotonic()
     # a smoke reconstruction job lives ~1-3 s (start-up included) on an idle machine: kill it 0.2 s in
-    records = [_run_and_kill(work, "simulation", 0.2), _run_and_kill(work, "aggregation", 0.0),
-               _run_and_kill(work, "figure", 0.3)]
+    stale = frozenset(planned_at_start)
+    records = [_run_and_kill(work, stage, delay, stale, t_seeded)
+               for stage, delay in (("simulation", 0.2), ("aggregation", 0.0), ("figure", 0.3))]
     snakemake(work, "--unlock", *SMOKE)
     final = snakemake(work, "--cores", "2", *SMOKE, check=False)
     seconds = time.monotonic() - t0
@@ -1002,14 +1050,19 @@ def test_resumed_run_completes_with_readable_results(kill_drill):
 
 @pytest.mark.slow
 def test_the_drill_redoes_what_was_removed_and_nothing_else(kill_drill):
-    """The copy the drill starts from plans the removed tissue's chain and what is made from the whole
-    grid, and none of the simulations it kept."""
+    """The copy the drill starts from plans the removed tissue's chain, the tables and the figures drawn
+    from them, and none of the simulations or figures it kept (a copied clone's figures stay up to date:
+    the figure rules' inputs are not recorded by the clone's absolute path)."""
     planned = kill_drill["planned_at_start"]
-    outside = sorted(f for f in planned if f.startswith("results/") and not f.startswith(KILL_DRILL_REDO))
+    outside = sorted(f for f in planned if f.startswith("results/") and not f.startswith(KILL_DRILL_REDO)
+                     and not f.startswith(("results/figures/", "results/videos/")))
     assert outside == []
     assert "results/homeostasis/regular/seed~1.h5" in planned
     assert len([f for f in planned if f.startswith("results/reconstruction/")]) == 8
-    assert {"results/tables/upsilon.csv", "results/figures/fig1_model.png", "results/videos/S4.mp4"} <= planned
+    assert {"results/tables/upsilon.csv", "results/figures/fig1_model.png", "results/figures/fig3_regular.png",
+            "results/figures/fig5_upsilon_regular.png"} <= planned
+    assert not planned & set(KILL_DRILL_KEEPS), sorted(planned & set(KILL_DRILL_KEEPS))
+    assert all((kill_drill["ref"] / f).is_file() for f in KILL_DRILL_KEEPS)
 
 
 @pytest.mark.slow
@@ -1028,13 +1081,15 @@ def test_resumed_run_equals_uninterrupted_run(kill_drill):
 # =============================================================== 3. determinism
 @pytest.mark.slow
 def test_cores_1_equals_cores_2(smoke_run, tmp_path_factory):
-    """One tissue's homeostasis, injury, reconstructions and quantifiers with `--cores 1`
-    (a subset of the smoke grid, for time) against the `--cores 2` smoke run."""
+    """One tissue's homeostasis, injury and two of its reconstructions (both ν_f* and both P_f of the
+    smoke grid) with their quantifiers, with `--cores 1` (a subset of the smoke grid, for time) against
+    the `--cores 2` smoke run, in a clean copy with the smoke run's virtualenv and JIT cache."""
     ref = smoke_run[0]
     work = clean_copy(tmp_path_factory.mktemp("cores1"))
-    copy_numba_cache(ref, work)
-    targets = [f for f in expected_outputs(work) if "/regular/" in f and "nuD~0.5" in f]
-    assert len(targets) == 8
+    share_environment(ref, work)  # its interpreter and JIT cache: no second compilation
+    targets = [f for f in expected_outputs(work) if "/regular/" in f and "nuD~0.5" in f
+               and ("nuf~0.25_Pf~0.2_" in f or "nuf~2_Pf~0.5_" in f)]
+    assert len(targets) == 4
     snakemake(work, "--cores", "1", *targets, *SMOKE)  # targets first: --configfile takes every name after it
     files = targets + ["results/homeostasis/regular/seed~1.h5", "results/injured/regular/seed~1.h5"]
     assert data_differences(ref, work, files) == []

@@ -75,9 +75,13 @@ def clean_copy(dest: Path) -> Path:
     return dest
 
 
-def copy_numba_cache(src_work: Path, dest_work: Path) -> None:
-    """Reuse the JIT cache of another working copy (same sources: the package is installed
-    editable, so every copy imports the same files); saves the warm-up compilation."""
+def share_environment(src_work: Path, dest_work: Path) -> None:
+    """Give ``dest_work`` the virtualenv of ``src_work`` (a link; ``make figures`` built it there) and a
+    copy of its JIT cache. The copy's jobs then run the same interpreter and package files (that
+    virtualenv's editable install points at ``src_work``'s sources), so they find the kernels compiled
+    for those files instead of compiling again: numba keys its cache by the source file's path, and a
+    cache copied alone, used by another virtualenv, misses (about 50 s of compilation)."""
+    (Path(dest_work) / ".venv").symlink_to(Path(src_work) / ".venv", target_is_directory=True)
     src = Path(src_work) / ".numba_cache"
     if src.is_dir():
         shutil.copytree(src, Path(dest_work) / ".numba_cache", dirs_exist_ok=True)
