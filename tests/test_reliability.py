@@ -890,12 +890,19 @@ def _marked_incomplete(work: Path) -> set[str]:
     return out
 
 
-def _run_and_kill(work: Path, stage: str, delay: float, stale: frozenset = frozenset(),
-                  t_seeded: float = 0.0) -> dict:
+def _stat(path: Path) -> tuple[int, int]:
+    st = path.stat()
+    return st.st_mtime_ns, st.st_size
+
+
+def _run_and_kill(work: Path, stage: str, delay: float, stale: dict | None = None) -> dict:
     """Start the smoke workflow, kill -9 its whole process group once a job of ``stage`` has run
-    for ``delay`` seconds, and take stock. A file of ``stale`` (planned when the drill began) not
-    written since ``t_seeded`` is an old figure waiting to be redrawn from redone inputs: not complete
-    (Snakemake's --summary calls it "ok")."""
+    for ``delay`` seconds, and take stock. ``stale``: {file: (mtime_ns, size)} of the copy's files that
+    were planned when the drill began (old figures drawn from the removed tissue). One of them not
+    rewritten since and planned again is waiting for its inputs to be redone: not complete (Snakemake's
+    --summary calls it "ok"). Once its inputs are back, bit for bit the same, Snakemake no longer plans
+    it (it compares their checksums): complete."""
+    stale = stale or {}
     rec = {"stage": stage}
     if (work / ".snakemake/locks").is_dir() and any((work / ".snakemake/locks").iterdir()):
         rec["locked"] = snakemake(work, "-n", "--cores", "1", *SMOKE, check=False).returncode != 0
@@ -931,10 +938,10 @@ def _run_and_kill(work: Path, stage: str, delay: float, stale: frozenset = froze
     snakemake(work, "--unlock", *SMOKE)
     status = _status(work)
     rec["marked_incomplete"] = _marked_incomplete(work)
+    rec["planned"] = planned_outputs(work, *SMOKE)
     rec["complete"] = {f for f, s in status.items()
                        if s == "ok" and (work / f).is_file() and f not in rec["marked_incomplete"]
-                       and not (f in stale and (work / f).stat().st_mtime < t_seeded)}
-    rec["planned"] = planned_outputs(work, *SMOKE)
+                       and not (f in rec["planned"] and _stat(work / f) == stale.get(f))}
     rec["stat"] = {f: ((work / f).stat().st_mtime_ns, (work / f).stat().st_size) for f in rec["complete"]}
     return rec
 
@@ -979,10 +986,10 @@ def kill_drill(smoke_run, tmp_path_factory):
     work = resumable_copy(ref, tmp_path_factory.mktemp("killed"))
     t_seeded = time.time()
     planned_at_start = planned_outputs(work, *SMOKE)
+    stale = {f: _stat(work / f) for f in planned_at_start if (work / f).is_file()}
     t0 = time.monotonic()
     # a smoke reconstruction job lives ~1-3 s (start-up included) on an idle machine: kill it 0.2 s in
-    stale = frozenset(planned_at_start)
-    records = [_run_and_kill(work, stage, delay, stale, t_seeded)
+    records = [_run_and_kill(work, stage, delay, stale)
                for stage, delay in (("simulation", 0.2), ("aggregation", 0.0), ("figure", 0.3))]
     snakemake(work, "--unlock", *SMOKE)
     final = snakemake(work, "--cores", "2", *SMOKE, check=False)
