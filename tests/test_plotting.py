@@ -13,6 +13,8 @@ import os
 import re
 import runpy
 import stat
+import subprocess
+import sys
 import types
 from pathlib import Path
 
@@ -78,6 +80,34 @@ def reconstruction_snapshots(params, seed=0, t_inj=4.0, times=(0.2, 0.5, 1.0, 2.
 
 
 # ----------------------------------------------------------------------------- style
+def test_the_frozen_seaborn_theme_is_seaborns():
+    """SEABORN_THEME (what use_style applies without importing seaborn) is what seaborn's set_theme sets
+    for the installed seaborn, value for value after matplotlib's validation; on failure, paste the
+    printed dictionary into style.py."""
+    import matplotlib as mpl
+
+    with mpl.rc_context():
+        mpl.rcParams.update(style.SEABORN_THEME)
+        frozen = {k: mpl.rcParams[k] for k in style.SEABORN_THEME}
+    from_seaborn = style.seaborn_theme()
+    assert frozen == from_seaborn, f"seaborn's theme changed; SEABORN_THEME = {from_seaborn!r}"
+    # a theme with one value off is noticed: the comparison is not vacuous
+    with mpl.rc_context():
+        mpl.rcParams.update({**style.SEABORN_THEME, "axes.linewidth": 1.5})
+        assert {k: mpl.rcParams[k] for k in style.SEABORN_THEME} != from_seaborn
+
+
+def test_the_figure_modules_and_their_style_do_not_import_seaborn():
+    """A figure job imports the plotting modules and applies the style: seaborn (and the scipy.stats it
+    imports, about 2 s) stays out of it."""
+    code = ("import sys\n"
+            "from ecmfate.plotting import appendix, calibration, diagnostics, snapshots, style, upsilon, video\n"
+            "style.use_style()\n"
+            "print(sorted(m for m in sys.modules if m.split('.')[0] == 'seaborn' or m == 'scipy.stats'))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]", out
+
+
 def test_save_writes_pdf_and_png_atomically(tmp_path):
     style.use_style()
     from matplotlib.figure import Figure

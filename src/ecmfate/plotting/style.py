@@ -16,11 +16,12 @@ from pathlib import Path
 from typing import Iterable, Sequence
 
 import matplotlib as mpl
+from matplotlib import cycler
 
 from ..tables import atomic_output
 
-__all__ = ["COLOURS", "NU_F_COLOURS", "EXTRA_COLOURS", "use_style", "save", "nu_f_colours", "fmt_number",
-           "style_tissue_axes"]
+__all__ = ["COLOURS", "NU_F_COLOURS", "EXTRA_COLOURS", "SEABORN_THEME", "use_style", "seaborn_theme", "save",
+           "nu_f_colours", "fmt_number", "style_tissue_axes"]
 
 #: Colours of the tissue panels (paper Figs. 3-4 and videos S1-S4).
 COLOURS = {
@@ -41,24 +42,90 @@ NU_F_COLOURS = {0.25: "tab:blue", 1.0: "tab:red", 2.0: "tab:green"}
 EXTRA_COLOURS = ("tab:purple", "tab:orange", "tab:brown", "tab:pink", "tab:olive", "tab:cyan", "tab:gray")
 
 
+#: The seaborn theme of the figures, ``seaborn.set_theme(**SEABORN_THEME_ARGS)``, as the rcParams it sets
+#: (seaborn 0.13; its 'rocket' colour map left out: :func:`use_style` sets viridis). Frozen here so that a
+#: figure job does not import seaborn, which imports scipy.stats: about 2 s of a 10 s job.
+#: ``tests/test_plotting.py`` checks it against :func:`seaborn_theme` (seaborn itself) for the installed
+#: seaborn; when seaborn changes its theme, that test fails and prints the dictionary to paste here.
+SEABORN_THEME_ARGS = {"context": "paper", "style": "ticks", "font_scale": 1.15}
+SEABORN_THEME = {
+    "axes.axisbelow": True,
+    "axes.edgecolor": ".15",
+    "axes.labelcolor": ".15",
+    "axes.labelsize": 11.040000000000001,
+    "axes.linewidth": 1.0,
+    "axes.prop_cycle": cycler(color=[
+        (0.2980392156862745, 0.4470588235294118, 0.6901960784313725),
+        (0.8666666666666667, 0.5176470588235295, 0.3215686274509804),
+        (0.3333333333333333, 0.6588235294117647, 0.40784313725490196),
+        (0.7686274509803922, 0.3058823529411765, 0.3215686274509804),
+        (0.5058823529411764, 0.4470588235294118, 0.7019607843137254),
+        (0.5764705882352941, 0.47058823529411764, 0.3764705882352941),
+        (0.8549019607843137, 0.5450980392156862, 0.7647058823529411),
+        (0.5490196078431373, 0.5490196078431373, 0.5490196078431373),
+        (0.8, 0.7254901960784313, 0.4549019607843137),
+        (0.39215686274509803, 0.7098039215686275, 0.803921568627451),
+    ]),
+    "axes.titlesize": 11.040000000000001,
+    "font.sans-serif": ["Arial", "DejaVu Sans", "Liberation Sans", "Bitstream Vera Sans", "sans-serif"],
+    "font.size": 11.040000000000001,
+    "grid.color": ".8",
+    "legend.fontsize": 10.12,
+    "legend.title_fontsize": 11.040000000000001,
+    "lines.linewidth": 1.2000000000000002,
+    "lines.markersize": 4.800000000000001,
+    "lines.solid_capstyle": "round",
+    "patch.edgecolor": "w",
+    "patch.force_edgecolor": True,
+    "patch.linewidth": 0.8,
+    "text.color": ".15",
+    "xtick.color": ".15",
+    "xtick.labelsize": 10.12,
+    "xtick.major.size": 4.800000000000001,
+    "xtick.major.width": 1.0,
+    "xtick.minor.size": 3.2,
+    "xtick.minor.width": 0.8,
+    "ytick.color": ".15",
+    "ytick.labelsize": 10.12,
+    "ytick.major.size": 4.800000000000001,
+    "ytick.major.width": 1.0,
+    "ytick.minor.size": 3.2,
+    "ytick.minor.width": 0.8,
+}
+
+#: The project's settings over the seaborn theme.
+PROJECT_STYLE = {
+    "figure.dpi": 100,
+    "savefig.dpi": 200,
+    "savefig.bbox": "tight",
+    "savefig.pad_inches": 0.05,
+    "pdf.fonttype": 42,
+    "ps.fonttype": 42,
+    "mathtext.fontset": "dejavusans",
+    "axes.titlesize": "medium",
+    "legend.frameon": False,
+    "image.cmap": "viridis",
+}
+
+
 def use_style() -> None:
-    """Apply the project's seaborn-based style (white "ticks" theme, paper context, embedded
-    TrueType fonts in PDFs, 200 dpi PNGs). Idempotent; every figure function calls it."""
+    """Apply the project's style: seaborn's white "ticks" theme in its "paper" context
+    (:data:`SEABORN_THEME`), then :data:`PROJECT_STYLE` (embedded TrueType fonts in PDFs, 200 dpi
+    PNGs). Idempotent; every figure function calls it. Does not import seaborn."""
+    mpl.rcParams.update(SEABORN_THEME)
+    mpl.rcParams.update(PROJECT_STYLE)
+
+
+def seaborn_theme() -> dict:
+    """The rcParams that ``seaborn.set_theme(**SEABORN_THEME_ARGS)`` changes from matplotlib's defaults,
+    computed by seaborn (imports it; the current rcParams are left as they were)."""
     import seaborn as sns
 
-    sns.set_theme(context="paper", style="ticks", font_scale=1.15)
-    mpl.rcParams.update({
-        "figure.dpi": 100,
-        "savefig.dpi": 200,
-        "savefig.bbox": "tight",
-        "savefig.pad_inches": 0.05,
-        "pdf.fonttype": 42,
-        "ps.fonttype": 42,
-        "mathtext.fontset": "dejavusans",
-        "axes.titlesize": "medium",
-        "legend.frameon": False,
-        "image.cmap": "viridis",
-    })
+    with mpl.rc_context():
+        mpl.rcdefaults()
+        before = dict(mpl.rcParams)
+        sns.set_theme(**SEABORN_THEME_ARGS)
+        return {k: v for k, v in mpl.rcParams.items() if v != before[k] and k != "image.cmap"}
 
 
 def nu_f_colours(values: Iterable[float]) -> dict[float, str]:
