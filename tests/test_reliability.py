@@ -952,7 +952,7 @@ def _run_and_kill(work: Path, stage: str, delay: float, stale: dict | None = Non
 #: keeps the others and the other tissues' simulations, as a resumed study finds them
 KILL_DRILL_REDO = tuple(f"results/{stage}/regular" for stage in ("homeostasis", "injured", "reconstruction",
                                                                 "quantifiers")) + ("results/tables",)
-#: figures and videos of the smoke run drawn from neither the regular tissue nor the tables: the drill keeps them
+#: figures of the smoke run drawn from neither the regular tissue nor the tables: the drill must keep them
 KILL_DRILL_KEEPS = ("results/figures/fig4_dynamic.png", "results/figures/diagnostics/fig4_dynamic_I.png",
                     "results/figures/figA1_potential.png", "results/figures/figA2_pic.png",
                     "results/figures/figA3_psi.png")
