@@ -68,19 +68,25 @@ def pytest_collection_modifyitems(config, items):
 
 #: the xdist group of every test that uses the session's smoke workflow run (workflow_helpers.smoke_run)
 SMOKE_GROUP = "smoke_run"
+#: tests that take minutes on their own (the pip-install test: a virtualenv, a cold JIT compilation and one
+#: tissue's chain, about 3 min): each its own group, sent right after the smoke group, so that the other
+#: worker starts it first and the short modules fill both workers' ends (sent last, it ran alone at the end)
+LONG_ALONE = ("test_pip_install_then_snakemake_without_path",)
 
 
 def _group_for_workers(items) -> None:
     """One worker group per test module, so that a module-scoped fixture is built once, and one group
     for every test that needs the smoke workflow run (a session fixture: it would otherwise run once per
     worker), sent first: it is the longest chain (the workflow, the kill drill, the --cores 1 rerun), and
-    the other worker takes the rest of the suite beside it."""
+    the other worker takes the rest of the suite beside it, starting with the LONG_ALONE tests."""
     smoke = set()
     for item in items:
         if "smoke_run" in item.fixturenames:
             smoke.add(item.nodeid)
-        item.add_marker(pytest.mark.xdist_group(SMOKE_GROUP if item.nodeid in smoke else item.path.name))
-    items.sort(key=lambda item: item.nodeid not in smoke)  # stable: the smoke group first, then as collected
+        group = SMOKE_GROUP if item.nodeid in smoke else item.name if item.name in LONG_ALONE else item.path.name
+        item.add_marker(pytest.mark.xdist_group(group))
+    # stable: the smoke group first, the long tests next, then as collected
+    items.sort(key=lambda item: 0 if item.nodeid in smoke else 1 if item.name in LONG_ALONE else 2)
 
 
 def _make_read_only(folder) -> str | None:

@@ -32,25 +32,29 @@ pytest_plugins = ["workflow_helpers"]  # the session fixture smoke_run, shared w
 # ------------------------------------------------------------------ fast checks
 def test_make_test_groups_the_smoke_runs_users_on_one_worker_and_keeps_modules_whole():
     """`make test` runs on two xdist workers (--dist loadgroup): every test that needs the session's
-    smoke run must share one group (else each worker runs the whole smoke workflow), sent first; every
-    other test's group is its module (a module-scoped fixture is built once)."""
-    from conftest import SMOKE_GROUP, _group_for_workers
+    smoke run must share one group (else each worker runs the whole smoke workflow), sent first; the
+    LONG_ALONE tests next, each in a group of its own; every other test's group is its module (a
+    module-scoped fixture is built once)."""
+    from conftest import LONG_ALONE, SMOKE_GROUP, _group_for_workers
 
     class Item:
         def __init__(self, module, name, fixtures):
             self.path, self.nodeid, self.fixturenames = Path(module), f"{module}::{name}", fixtures
+            self.name = name
             self.marks = []
 
         def add_marker(self, mark):
             self.marks.append(mark)
 
+    long = LONG_ALONE[0]
     items = [Item("tests/test_a.py", "t1", ["tmp_path"]), Item("tests/test_a.py", "t2", ["kill_drill", "smoke_run"]),
-             Item("tests/test_b.py", "t3", []), Item("tests/test_c.py", "t4", ["smoke_run"]),
-             Item("tests/test_b.py", "t5", ["monkeypatch"])]
+             Item("tests/test_b.py", "t3", []), Item("tests/test_c.py", long, ["tmp_path"]),
+             Item("tests/test_c.py", "t4", ["smoke_run"]), Item("tests/test_b.py", "t5", ["monkeypatch"])]
     _group_for_workers(items)
     groups = [(it.nodeid.split("::")[1], *[m.args[0] for m in it.marks if m.name == "xdist_group"]) for it in items]
-    assert groups == [("t2", SMOKE_GROUP), ("t4", SMOKE_GROUP), ("t1", "test_a.py"), ("t3", "test_b.py"),
-                      ("t5", "test_b.py")]
+    assert groups == [("t2", SMOKE_GROUP), ("t4", SMOKE_GROUP), (long, long), ("t1", "test_a.py"),
+                      ("t3", "test_b.py"), ("t5", "test_b.py")]
+    assert set(LONG_ALONE) <= set(globals())  # a renamed long test would silently lose its place
     make = (Path(__file__).resolve().parents[1] / "Makefile").read_text()
     assert "--dist loadgroup --no-loadscope-reorder" in make  # the order above is the order the workers get
 
