@@ -942,7 +942,7 @@ def _run_and_kill(work: Path, stage: str, delay: float, stale: dict | None = Non
     rec["complete"] = {f for f, s in status.items()
                        if s == "ok" and (work / f).is_file() and f not in rec["marked_incomplete"]
                        and not (f in rec["planned"] and _stat(work / f) == stale.get(f))}
-    rec["stat"] = {f: ((work / f).stat().st_mtime_ns, (work / f).stat().st_size) for f in rec["complete"]}
+    rec["stat"] = {f: _stat(work / f) for f in rec["complete"]}
     return rec
 
 
@@ -1038,8 +1038,7 @@ def test_resume_plans_only_unfinished_jobs_and_keeps_finished_files(kill_drill):
                       "figure": lambda h: h.replace("logs/", "results/", 1).replace(".log", ".png")}
         assert hit_output[rec["stage"]](rec["hit"]) in rec["planned"], rec["hit"]
         # no file that was complete at the kill was written again by any later run
-        changed = [f for f, st in rec["stat"].items()
-                   if ((work / f).stat().st_mtime_ns, (work / f).stat().st_size) != st]
+        changed = [f for f, st in rec["stat"].items() if _stat(work / f) != st]
         assert changed == [], changed
 
 
