@@ -225,6 +225,31 @@ def test_rerun_model_parameter_reruns_dependants(smoke_run):
     assert jobs.get("homeostasis") == 3 and jobs.get("reconstruct") == 24
 
 
+@pytest.mark.slow
+def test_study_floor_benchmark_on_the_smoke_run(smoke_run, monkeypatch):
+    """benchmarks/study_floor.py (docs/performance.md, "A floor under the study's time") on the smoke
+    run's jobs: each job's iterations are its recorded relax iterations scaled up by about record_every, and
+    its floors (one gradient, then gradient and residual, per iteration) stay below its measured time."""
+    work, _, _ = smoke_run
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    import study_floor
+
+    from ecmfate import io
+
+    d = study_floor.study_rows(work, 2, 2)
+    assert len(d) == 24 and d.measured_s.notna().all()
+    for row in d.itertuples():
+        path = work / "results/reconstruction" / row.tissue / row.point / f"{row.seed}.h5"
+        with h5py.File(path) as h:
+            recorded = float(h["timeseries/relax_iterations"][1:].sum())
+        every = io.read_params(path).record_every
+        # one row in every record_every steps, and the first one or two steps' rows besides
+        assert every * recorded / 2 <= row.iterations <= every * recorded, row
+        assert 0 < row.floor_gradient_s < row.floor_residual_s < row.measured_s, row
+    text = study_floor.report(d, 2)
+    assert "floor, one gradient per iteration" in text and "24 of 24 jobs have one" in text
+
+
 # What the installed-package run builds: one tissue's chain (the regular one, the cheapest) and every
 # kind of rule on it: homeostasis, injury, reconstruction with its quantifiers, a Upsilon figure, a
 # snapshot figure, the model figure, a video, an appendix figure and Table 1. The whole smoke
