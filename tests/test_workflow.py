@@ -7,6 +7,7 @@ copy of the repository's tracked files, and the rerun checks are dry runs on tha
 import os
 import re
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -248,6 +249,23 @@ def test_study_floor_benchmark_on_the_smoke_run(smoke_run, monkeypatch):
         assert 0 < row.floor_gradient_s < row.floor_residual_s < row.measured_s, row
     text = study_floor.report(d, 2)
     assert "floor, one gradient per iteration" in text and "24 of 24 jobs have one" in text
+
+
+@pytest.mark.slow
+def test_iteration_profile_timers_on_the_smoke_run(smoke_run):
+    """benchmarks/iteration_profile.py --timers (docs/performance.md, "Where an iteration's time goes")
+    on a smoke injured tissue: every relax and every call into a kernel within it timed, the kernels a
+    share of the relaxes between 0 and 100 %."""
+    work, _, _ = smoke_run
+    injured = work / "results/injured/regular/seed~1.h5"
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks/iteration_profile.py"), str(injured), "--t", "0.5",
+                           "--timers"], capture_output=True, text=True, timeout=300, cwd=work)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    m = re.search(r"relax: 10 calls, .* (\d+) iterations, .*\nkernels: .*\(([\d.]+) %\).*relax / kernels = ([\d.]+)",
+                  proc.stdout)
+    assert m, proc.stdout
+    assert int(m.group(1)) >= 10 and 0 < float(m.group(2)) < 100 and float(m.group(3)) > 1, proc.stdout
+    assert "mechanics.energy._energy_grad_kernel" in proc.stdout
 
 
 # What the installed-package run builds: one tissue's chain (the regular one, the cheapest) and every
