@@ -5,7 +5,8 @@ least work any iteration must do (docs/performance.md, "A floor under the study'
 
 ROOT is a clone that ran the study (`make figures`). For every reconstruction file under
 ROOT/results/reconstruction this reads the relax iterations of its recorded steps (one in
-``record_every``) and estimates the job's iterations as their sum times (steps / recorded steps).
+``record_every``, and the step of each snapshot) and estimates the job's iterations as their sum
+times (steps / recorded steps).
 At ``--snapshots`` of its saved snapshots, evenly spaced from the injury to the end, it times, on
 this machine, the fastest of ``--repeats`` calls of
 
@@ -85,7 +86,7 @@ def job_row(root: Path, path: Path, n_snapshots: int, repeats: int) -> dict:
     count = io.snapshot_count(path)
     picks = np.unique(np.linspace(0, count - 1, n_snapshots).round().astype(int))
     costs = np.array([evaluation_costs(path, int(i), repeats) for i in picks])
-    # the records after the injured state: one every record_every steps of the job
+    # the rows after the injured state's: one every record_every steps, and one at each snapshot time besides
     steps = round(params.t_reconstruction / params.dt)
     after = t_rec > t_rec[0]
     per_record = steps / max(int(after.sum()), 1)

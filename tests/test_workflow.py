@@ -237,14 +237,14 @@ def test_study_floor_benchmark_on_the_smoke_run(smoke_run, monkeypatch):
 
     from ecmfate import io
 
-    d = study_floor.study_rows(work, 2, 2)
+    d = study_floor.study_rows(work, 2, 5)  # the fastest of 5 calls: the two floors' order is not timing noise
     assert len(d) == 24 and d.measured_s.notna().all()
     for row in d.itertuples():
         path = work / "results/reconstruction" / row.tissue / row.point / f"{row.seed}.h5"
         with h5py.File(path) as h:
             recorded = float(h["timeseries/relax_iterations"][1:].sum())
         every = io.read_params(path).record_every
-        # one row in every record_every steps, and the first one or two steps' rows besides
+        # one row in every record_every steps, and one at each snapshot time besides
         assert every * recorded / 2 <= row.iterations <= every * recorded, row
         assert 0 < row.floor_gradient_s < row.floor_residual_s < row.measured_s, row
     text = study_floor.report(d, 2)
